@@ -1,0 +1,435 @@
+r"""Our SQP for the inner MPCC: proxsuite QPs, l1 merit, backtracking, Scholtes homotopy.
+
+Each iteration linearises every constraint of :class:`~stocs_pin.mpcc.InnerMPCC` at the
+current iterate (analytic sparse Jacobians, rows scaled to be dimensionless) and solves
+
+.. math::
+    \min_d \tfrac12 d^\top W d \quad\text{s.t.}\quad c_{eq} + J_{eq} d = 0,\;
+    l \le c_{in} + J_{in} d \le u,\; d_{lo} \le d \le d_{hi}
+
+with ``proxsuite.proxqp.sparse``. The problem is a pure feasibility problem (the paper's
+objective is zero), so the positive-definite Hessian model ``W = rho diag(1/s_i^2)`` is a
+proximal term on the variables' typical magnitudes ``s_i``: each QP returns the smallest
+scaled step that satisfies the linearisation, a Gauss-Newton step on feasibility. Steps
+are globalised by backtracking on the l1 norm of the scaled constraint violation (the l1
+merit with zero objective). When a linearisation is infeasible, proxsuite's
+closest-feasible mode (``primal_infeasibility_solving``) gives the elastic step that
+minimises the linearised violation, as SNOPT's elastic mode does.
+
+Complementarity ``0 <= a _|_ b >= 0`` is relaxed to ``a b <= eps`` (Scholtes) and eps is
+driven down a geometric schedule to ``eps_min``, each stage warm-started from the last.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import proxsuite
+import scipy.sparse as sp
+
+from .mpcc import INF, InnerMPCC, Iterate
+
+log = logging.getLogger(__name__)
+
+
+class Status(enum.Enum):
+    """Outcome of an inner solve."""
+
+    CONVERGED = "converged"
+    """Feasible to tolerance at the final relaxation ``eps_min``."""
+    ITERATION_LIMIT = "iteration_limit"
+    """The QP budget ran out before convergence."""
+    INFEASIBLE = "infeasible"
+    """The line search could not reduce the violation (locally infeasible problem)."""
+    NUMERICAL_FAILURE = "numerical_failure"
+    """NaN/inf in the problem data or a QP that proxsuite could not solve."""
+
+
+@dataclass(frozen=True)
+class ScholtesOptions:
+    """Relaxation schedule ``eps_0 > eps_1 > ... >= eps_min`` of ``a b <= eps``.
+
+    Attributes:
+        eps_initial: first relaxation (N m for contact pairs); default 1e-4.
+        eps_min: final relaxation; 1e-4 is the paper's complementarity threshold. Default 1e-6.
+        reduction: factor between stages, in (0, 1). Default 0.01.
+        stage_tolerance: scaled feasibility tolerance of the intermediate stages (looser
+            than the final one, since they only warm-start the next). Default 1e-5.
+    """
+
+    eps_initial: float = 1e-4
+    eps_min: float = 1e-6
+    reduction: float = 0.01
+    stage_tolerance: float = 1e-5
+
+    def __post_init__(self):
+        if not (0 < self.eps_min <= self.eps_initial):
+            raise ValueError(
+                f"need 0 < eps_min <= eps_initial, got eps_min={self.eps_min}, eps_initial={self.eps_initial}"
+            )
+        if not (0 < self.reduction < 1):
+            raise ValueError(f"reduction must be in (0, 1), got {self.reduction}")
+        if not self.stage_tolerance > 0:
+            raise ValueError(f"stage_tolerance must be > 0, got {self.stage_tolerance}")
+
+    def schedule(self, start: float | None = None) -> list[float]:
+        """The eps values, from ``start`` (default ``eps_initial``) down to ``eps_min``."""
+        eps = self.eps_initial if start is None else max(start, self.eps_min)
+        out = [eps]
+        while out[-1] > self.eps_min * (1 + 1e-12):
+            out.append(max(out[-1] * self.reduction, self.eps_min))
+        return out
+
+
+@dataclass(frozen=True)
+class QPOptions:
+    """Settings forwarded to ``proxsuite.proxqp.sparse.QP``.
+
+    Attributes:
+        eps_abs: absolute primal/dual tolerance. Default 1e-9.
+        eps_rel: relative tolerance. Default 0.
+        max_iter: proxsuite iteration cap per QP. Default 2000.
+        reuse: keep the QP object and ``update`` it while the sparsity pattern is unchanged
+            (else rebuild each iteration). Default True.
+    """
+
+    eps_abs: float = 1e-9
+    eps_rel: float = 0.0
+    max_iter: int = 2000
+    reuse: bool = True
+
+    def __post_init__(self):
+        if not self.eps_abs > 0 or self.eps_rel < 0:
+            raise ValueError(f"QP tolerances must be positive, got eps_abs={self.eps_abs}, eps_rel={self.eps_rel}")
+        if self.max_iter < 1:
+            raise ValueError(f"max_iter must be >= 1, got {self.max_iter}")
+
+
+@dataclass(frozen=True)
+class SQPOptions:
+    """Settings of :class:`SQPSolver`.
+
+    Attributes:
+        max_iterations: total QP budget of one :meth:`SQPSolver.solve`. Default 60.
+        tolerance: final feasibility tolerance on the largest scaled constraint violation
+            (rows are divided by the weight m g, weight x object size, object size, ...).
+            Default 1e-8.
+        proximal_weight: ``rho`` of the Hessian model ``rho diag(1/s^2)``. Default 1.
+        max_translation_step, max_rotation_step: trust region on each pose step, m and
+            rad. Default 0.05 m and 0.5 rad.
+        elastic_weight: quadratic penalty on the elastic variables of the scaled
+            equality and complementarity rows (relative to the proximal weights ~1).
+            Default 1e6.
+        motion_weight: extra factor of the proximal weights of poses and twists, so that
+            steps change forces before motion. Default 1e2.
+        line_search_steps: backtracking halvings before giving up. Default 12.
+        armijo: sufficient-decrease fraction of the l1 merit. Default 1e-4.
+        verbose: log one table row per iteration at INFO level.
+        scholtes: the relaxation schedule.
+        qp: proxsuite settings.
+    """
+
+    max_iterations: int = 60
+    tolerance: float = 1e-8
+    proximal_weight: float = 1.0
+    max_translation_step: float = 0.05
+    max_rotation_step: float = 0.5
+    elastic_weight: float = 1e6
+    motion_weight: float = 1e2
+    line_search_steps: int = 12
+    armijo: float = 1e-4
+    verbose: bool = False
+    scholtes: ScholtesOptions = field(default_factory=ScholtesOptions)
+    qp: QPOptions = field(default_factory=QPOptions)
+
+    def __post_init__(self):
+        if self.max_iterations < 1:
+            raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
+        for name in ("tolerance", "proximal_weight", "elastic_weight", "motion_weight", "max_translation_step", "max_rotation_step"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.line_search_steps < 1:
+            raise ValueError(f"line_search_steps must be >= 1, got {self.line_search_steps}")
+        if not 0 < self.armijo < 1:
+            raise ValueError(f"armijo must be in (0, 1), got {self.armijo}")
+
+
+@dataclass
+class IterationLog:
+    """One SQP iteration, as data."""
+
+    iteration: int
+    eps: float
+    violation: float
+    """Largest scaled violation before the step."""
+    merit: float
+    """l1 norm of the scaled violation before the step."""
+    step_norm: float
+    """Infinity norm of the scaled step."""
+    alpha: float
+    qp_status: str
+    qp_iterations: int
+    qp_time: float
+
+
+@dataclass
+class Residuals:
+    """Unscaled constraint residuals of an iterate.
+
+    Attributes:
+        penetration: deepest penetration of the index points, ``max(0, -phi)``, m.
+        complementarity: largest product ``a b`` over the complementarity pairs.
+        balance_force, balance_torque: largest Newton-Euler residual, N and N m.
+        equality: largest unscaled equality residual of any kind.
+        inequality: largest violation of the inequality rows other than complementarity.
+    """
+
+    penetration: float
+    complementarity: float
+    balance_force: float
+    balance_torque: float
+    equality: float
+    inequality: float
+
+
+@dataclass
+class Timings:
+    qp: float = 0.0
+    assembly: float = 0.0
+    other: float = 0.0
+
+    @property
+    def total(self) -> float:
+        return self.qp + self.assembly + self.other
+
+
+@dataclass
+class SQPResult:
+    """What :meth:`SQPSolver.solve` returns."""
+
+    status: Status
+    iterate: Iterate
+    iterations: int
+    eps: float
+    residuals: Residuals
+    timings: Timings
+    log: list[IterationLog]
+    message: str = ""
+
+    @property
+    def converged(self) -> bool:
+        return self.status is Status.CONVERGED
+
+
+def residuals(mpcc: InnerMPCC, it: Iterate, eps: float) -> Residuals:
+    """Unscaled residuals of ``it`` (see :class:`Residuals`)."""
+    ceq, cin, lo, hi = mpcc.evaluate(it, eps)
+    L = mpcc.layout
+    T = L.n_steps
+    bal = np.abs(ceq[: 6 * T].reshape(T, 6))
+    ca, cb = mpcc.complementarity_pairs()
+    z = it.values
+    comp = float(np.max(z[ca] * z[cb])) if len(ca) else 0.0
+    n_comp = len(ca)
+    other = np.maximum(cin[n_comp:] - hi[n_comp:], lo[n_comp:] - cin[n_comp:])
+    pen = 0.0
+    if L.n_points:
+        pen = float(max(0.0, -mpcc.problem.environment.distance(mpcc.world_points(it)).min()))
+    return Residuals(
+        penetration=pen,
+        complementarity=comp,
+        balance_force=float(bal[:, :3].max()),
+        balance_torque=float(bal[:, 3:].max()),
+        equality=float(np.abs(ceq).max()) if len(ceq) else 0.0,
+        inequality=float(max(0.0, other.max())) if len(other) else 0.0,
+    )
+
+
+class SQPSolver:
+    """SQP with Scholtes homotopy for :class:`~stocs_pin.mpcc.InnerMPCC` problems."""
+
+    def __init__(self, options: SQPOptions | None = None):
+        self.options = options or SQPOptions()
+        self._qp = None
+        self._qp_key = None
+
+    # ------------------------------------------------------------------ merit
+    def _violation(self, mpcc: InnerMPCC, it: Iterate, eps: float) -> tuple[float, float]:
+        """(l1, inf) norms of the scaled violation of all nonlinear rows."""
+        ceq, cin, lo, hi = mpcc.evaluate(it, eps)
+        es, ins = mpcc.row_scales()
+        v = np.concatenate([np.abs(ceq) * es, np.maximum(0.0, np.maximum(cin - hi, lo - cin)) * ins])
+        if not np.all(np.isfinite(v)):
+            return np.inf, np.inf
+        return float(v.sum()), float(v.max()) if len(v) else 0.0
+
+    # ------------------------------------------------------------------ QP
+    def _new_qp(self, H, A, b, C, l, u, elastic: bool):
+        opts = self.options.qp
+        qp = proxsuite.proxqp.sparse.QP(H.shape[0], A.shape[0], C.shape[0])
+        qp.settings.eps_abs = opts.eps_abs
+        qp.settings.eps_rel = opts.eps_rel
+        qp.settings.max_iter = opts.max_iter
+        qp.settings.verbose = False
+        # Closest-feasible ("elastic") mode costs several times more per QP: fallback only.
+        qp.settings.primal_infeasibility_solving = elastic
+        qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
+        qp.init(H, np.zeros(H.shape[0]), A, b, C, l, u)
+        return qp
+
+    def _solve_qp(self, H, A, b, C, l, u):
+        """Solve one QP; returns ``(results, seconds, elastic)``."""
+        opts = self.options.qp
+        key = (H.shape[0], A.shape[0], C.shape[0], A.nnz, C.nnz)
+        t0 = time.perf_counter()
+        if opts.reuse and self._qp is not None and self._qp_key == key:
+            qp = self._qp
+            qp.update(H, None, A, b, C, l, u)
+        else:
+            qp = self._new_qp(H, A, b, C, l, u, elastic=False)
+            self._qp, self._qp_key = qp, key
+        qp.solve()
+        elastic = False
+        if qp.results.info.status != proxsuite.proxqp.PROXQP_SOLVED:
+            # Infeasible linearisation (or proxsuite gave up): elastic re-solve.
+            qp = self._new_qp(H, A, b, C, l, u, elastic=True)
+            qp.solve()
+            elastic = True
+            self._qp = None
+        return qp.results, time.perf_counter() - t0, elastic
+
+    # ------------------------------------------------------------------ main loop
+    def solve(
+        self,
+        mpcc: InnerMPCC,
+        iterate: Iterate,
+        eps_start: float | None = None,
+        max_iterations: int | None = None,
+    ) -> SQPResult:
+        """Solve ``mpcc`` from ``iterate`` down the Scholtes schedule.
+
+        Args:
+            mpcc: the inner problem.
+            iterate: starting point (not modified).
+            eps_start: first relaxation (default ``scholtes.eps_initial``); a warm start
+                near a solution can start at ``eps_min``.
+            max_iterations: QP budget (default ``options.max_iterations``).
+        """
+        opts = self.options
+        budget = opts.max_iterations if max_iterations is None else int(max_iterations)
+        schedule = opts.scholtes.schedule(eps_start)
+        timings = Timings()
+        history: list[IterationLog] = []
+        t_start = time.perf_counter()
+        it = iterate.copy()
+        weights = opts.proximal_weight / mpcc.variable_scale() ** 2
+        # Slacks are fixed by their defining equalities: weighing them in the step norm
+        # would reward spreading force over cancelling pyramid edges and hovering.
+        weights[mpcc.slack_mask()] *= 1e-3
+        # Prefer changing forces over changing the motion: otherwise the smallest step
+        # trades support force for a slow "sinking" velocity in the m v / dt term.
+        weights[mpcc.motion_mask()] *= opts.motion_weight
+        n_iter = 0
+        status, message = Status.ITERATION_LIMIT, ""
+        stage = 0
+        eps = schedule[0]
+        if opts.verbose:
+            log.info("%4s %9s %10s %10s %9s %6s %8s %7s", "iter", "eps", "merit", "viol", "step", "alpha", "qp_iter", "qp_ms")
+        while True:
+            final = stage == len(schedule) - 1
+            tol = opts.tolerance if final else max(opts.tolerance, opts.scholtes.stage_tolerance)
+            t0 = time.perf_counter()
+            mpcc.refresh_frames(it)
+            merit0, viol0 = self._violation(mpcc, it, eps)
+            timings.assembly += time.perf_counter() - t0
+            if not np.isfinite(merit0):
+                status, message = Status.NUMERICAL_FAILURE, "non-finite constraint values"
+                break
+            if viol0 <= tol:
+                if final:
+                    status = Status.CONVERGED
+                    break
+                stage += 1
+                eps = schedule[stage]
+                continue
+            if n_iter >= budget:
+                status, message = Status.ITERATION_LIMIT, f"QP budget of {budget} used"
+                break
+            t0 = time.perf_counter()
+            ceq, Jeq, cin, Jin, lo, hi = mpcc.linearize(it, eps)
+            es, ins = mpcc.row_scales()
+            dlo, dhi = mpcc.step_bounds(it, opts.max_translation_step, opts.max_rotation_step)
+            n = mpcc.layout.size
+            n_eq, n_comp = Jeq.shape[0], len(mpcc.complementarity_pairs()[0])
+            n_el = n_eq + n_comp
+            # Elastic variables e (free, quadratic penalty) on the equality and the
+            # complementarity rows keep every linearisation feasible without proxsuite's
+            # much slower closest-feasible mode, and add no inequality rows.
+            A = sp.hstack([sp.diags(es) @ Jeq, sp.identity(n_eq), sp.csc_matrix((n_eq, n_comp))]).tocsc()
+            b = -es * ceq
+            Jin_s = sp.diags(ins) @ Jin
+            el_in = sp.vstack([
+                sp.hstack([sp.csc_matrix((n_comp, n_eq)), -sp.identity(n_comp)]),
+                sp.csc_matrix((Jin.shape[0] - n_comp, n_el)),
+            ])
+            C = sp.vstack([
+                sp.hstack([Jin_s, el_in]),
+                sp.hstack([sp.identity(n), sp.csc_matrix((n, n_el))]),
+            ]).tocsc()
+            l_in = np.where(lo <= -INF, -INF, ins * (lo - cin))
+            u_in = np.where(hi >= INF, INF, ins * (hi - cin))
+            l_all = np.concatenate([l_in, dlo])
+            u_all = np.concatenate([u_in, dhi])
+            H = sp.diags(np.concatenate([weights, np.full(n_el, opts.elastic_weight)])).tocsc()
+            timings.assembly += time.perf_counter() - t0
+            if not (np.all(np.isfinite(A.data)) and np.all(np.isfinite(C.data)) and np.all(np.isfinite(b))):
+                status, message = Status.NUMERICAL_FAILURE, "non-finite Jacobian"
+                break
+            results, qp_time, elastic = self._solve_qp(H, A, b, C, l_all, u_all)
+            timings.qp += qp_time
+            n_iter += 1
+            qp_status = results.info.status
+            d = np.asarray(results.x)[:n]
+            if qp_status not in (
+                proxsuite.proxqp.PROXQP_SOLVED,
+                proxsuite.proxqp.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE,
+                proxsuite.proxqp.PROXQP_MAX_ITER_REACHED,
+            ) or not np.all(np.isfinite(d)):
+                status, message = Status.NUMERICAL_FAILURE, f"QP failed with status {qp_status}"
+                break
+            # Backtracking on the l1 merit.
+            t0 = time.perf_counter()
+            alpha, accepted = 1.0, False
+            for _ in range(opts.line_search_steps):
+                trial = mpcc.retract(it, d, alpha)
+                merit, _ = self._violation(mpcc, trial, eps)
+                if merit <= (1.0 - opts.armijo * alpha) * merit0:
+                    accepted = True
+                    break
+                alpha *= 0.5
+            timings.other += time.perf_counter() - t0
+            scaled_step = float(np.max(np.abs(d) / mpcc.variable_scale())) if n else 0.0
+            entry = IterationLog(
+                n_iter, eps, viol0, merit0, scaled_step, alpha if accepted else 0.0,
+                str(qp_status).rsplit(".", 1)[-1], int(results.info.iter), qp_time,
+            )
+            history.append(entry)
+            if opts.verbose:
+                log.info(
+                    "%4d %9.1e %10.3e %10.3e %9.2e %6.3f %8d %7.1f", entry.iteration, eps, merit0,
+                    viol0, scaled_step, entry.alpha, entry.qp_iterations, 1e3 * qp_time,
+                )
+            if not accepted:
+                status, message = Status.INFEASIBLE, "line search failed to reduce the violation"
+                break
+            it = trial
+        t0 = time.perf_counter()
+        mpcc.refresh_frames(it)
+        res = residuals(mpcc, it, eps)
+        timings.assembly += time.perf_counter() - t0
+        timings.other = max(0.0, time.perf_counter() - t_start - timings.qp - timings.assembly)
+        return SQPResult(status, it, n_iter, eps, res, timings, history, message)

@@ -1,0 +1,140 @@
+"""Inner MPCC: index map, warm-start transfer, analytic Jacobians vs finite differences."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from stocs_pin.geometry.sdf import HalfSpace, SignedDistanceField, as_points
+from stocs_pin.mpcc import InnerMPCC, pyramid_edges
+from stocs_pin.problem import Bounds, RigidObject, RobotContact, TrajectoryProblem
+
+from fd import central_jacobian, relative_error
+
+
+class Ball(SignedDistanceField):
+    """Exact SDF of a solid ball: a curved environment with varying normals."""
+
+    def __init__(self, center, radius):
+        self.center, self.radius = np.asarray(center, float), float(radius)
+
+    def evaluate(self, points):
+        d = as_points(points) - self.center
+        r = np.linalg.norm(d, axis=1)
+        return r - self.radius, d / r[:, None]
+
+
+def random_problem(env, rng, sliding=True, quasi_dynamic=True, n_steps=4):
+    body = RigidObject(0.1, [0.01, 0.02, 0.025], np.diag([1e-4, 2e-4, 1.5e-4]) + 1e-5, 0.05)
+    robot = RobotContact(rng.normal(size=(3, 3)) * 0.03, rng.normal(size=(3, 3)), 0.8)
+    big = Bounds(position=np.array([[-5.0] * 3, [5.0] * 3]))
+    return TrajectoryProblem(
+        env, body, robot, pin.SE3.Random(), pin.SE3.Random(), n_steps=n_steps,
+        sliding=sliding, quasi_dynamic=quasi_dynamic, bounds=big,
+    )
+
+
+def random_iterate(mpcc, rng):
+    it = mpcc.initial_iterate()
+    it.positions += rng.normal(size=it.positions.shape) * 0.1
+    it.rotations = np.array([R @ pin.exp3(rng.normal(size=3)) for R in it.rotations])
+    it.values = np.abs(rng.normal(size=it.values.shape))
+    it.values[mpcc.layout.pose_mask()] = 0.0
+    mpcc.refresh_frames(it)
+    return it
+
+
+@pytest.mark.parametrize("env", [HalfSpace(), Ball([0.0, 0.0, -1.0], 1.0)], ids=["plane", "ball"])
+@pytest.mark.parametrize("sliding", [True, False])
+@pytest.mark.parametrize("quasi_dynamic", [True, False])
+def test_jacobians_match_central_differences(env, sliding, quasi_dynamic):
+    """Every equality and inequality row, with frames frozen (see mpcc module docstring)."""
+    rng = np.random.default_rng(7)
+    pb = random_problem(env, rng, sliding, quasi_dynamic)
+    mpcc = InnerMPCC(pb, [rng.normal(size=(n, 3)) * 0.05 for n in (2, 0, 3, 1)])
+    it = random_iterate(mpcc, rng)
+    eps = 1e-3
+    _, J_eq, _, J_in, _, _ = mpcc.linearize(it, eps)
+
+    def rows(step, which):
+        return mpcc.evaluate(mpcc.retract(it, step, 1.0), eps)[which]
+
+    n = mpcc.layout.size
+    assert relative_error(J_eq.toarray(), central_jacobian(lambda d: rows(d, 0), n)) <= 1e-6
+    assert relative_error(J_in.toarray(), central_jacobian(lambda d: rows(d, 1), n)) <= 1e-6
+
+
+def test_layout_is_a_partition_and_banded():
+    rng = np.random.default_rng(0)
+    pb = random_problem(HalfSpace(), rng)
+    mpcc = InnerMPCC(pb, [np.zeros((n, 3)) for n in (1, 2, 0, 3)])
+    L = mpcc.layout
+    idx = np.concatenate([
+        L.step(0).ravel(), L.step(3).ravel(), L.step(6).ravel(), L.step(9).ravel(),
+        L.robot().ravel(), L.point(np.arange(L.point_size)).ravel(),
+    ])
+    assert np.array_equal(np.sort(idx), np.arange(L.size))
+    # Each point's block lies inside its own time step's block.
+    ends = np.append(L.step_base[1:], L.size)
+    assert np.all(L.point_base >= L.step_base[L.point_step])
+    assert np.all(L.point_base + L.point_size <= ends[L.point_step])
+
+
+def test_transfer_keeps_values_and_zeroes_new_forces():
+    rng = np.random.default_rng(1)
+    pb = random_problem(HalfSpace(), rng)
+    old_pts = [rng.normal(size=(n, 3)) * 0.05 for n in (1, 0, 2, 1)]
+    old = InnerMPCC(pb, old_pts)
+    it = random_iterate(old, rng)
+    new_pts = [np.vstack([p, rng.normal(size=(k, 3)) * 0.05]) for p, k in zip(old_pts, (1, 2, 0, 1))]
+    new = InnerMPCC(pb, new_pts)
+    moved = new.transfer(old, it)
+    Lo, Ln = old.layout, new.layout
+    for t in range(4):
+        no = Lo.points_per_step[t]
+        sel_o = Lo.point_step == t
+        sel_n = np.nonzero(Ln.point_step == t)[0]
+        np.testing.assert_array_equal(
+            moved.values[Ln.point(np.arange(Ln.point_size))[sel_n[:no]]],
+            it.values[Lo.point(np.arange(Lo.point_size))[sel_o]],
+        )
+        fresh = sel_n[no:]
+        assert np.all(moved.values[Ln.point(Ln.LAM_N)[fresh]] == 0)
+        assert np.all(moved.values[Ln.point(Ln.LAM_F)[fresh]] == 0)
+    np.testing.assert_array_equal(moved.values[Ln.robot()], it.values[Lo.robot()])
+    with pytest.raises(ValueError, match="only grow"):
+        old.transfer(new, moved)
+
+
+def test_pyramid_edges_are_unit_tangent_and_evenly_spaced():
+    rng = np.random.default_rng(2)
+    n = rng.normal(size=(50, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    e = pyramid_edges(n, 6)
+    np.testing.assert_allclose(np.linalg.norm(e, axis=2), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.einsum("nkj,nj->nk", e, n), 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.einsum("nj,nj->n", e[:, 0], e[:, 1]), np.cos(np.pi / 3), atol=1e-12)
+
+
+def test_bad_input_is_reported():
+    rng = np.random.default_rng(3)
+    pb = random_problem(HalfSpace(), rng)
+    with pytest.raises(ValueError, match="one entry per time step"):
+        InnerMPCC(pb, [np.zeros((1, 3))] * 3)
+    with pytest.raises(ValueError, match="finite"):
+        InnerMPCC(pb, [np.full((1, 3), np.nan)] * 4)
+    with pytest.raises(ValueError, match="friction"):
+        TrajectoryProblem(HalfSpace(), pb.body, None, pb.start, pb.goal, friction=-0.1,
+                          bounds=pb.bounds)
+    with pytest.raises(ValueError, match="robot contact points"):
+        RobotContact(np.zeros((2, 3)), np.ones((3, 3)))
+    with pytest.raises(ValueError, match="robot friction"):
+        RobotContact(np.zeros((1, 3)), np.ones((1, 3)), friction=-1.0)
+    with pytest.raises(ValueError, match="at least one point"):
+        RobotContact(np.zeros((0, 3)), np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="mass"):
+        RigidObject(-1.0, np.zeros(3), np.eye(3))
+    with pytest.raises(ValueError, match="positive definite"):
+        RigidObject(1.0, np.zeros(3), -np.eye(3))
+    with pytest.raises(ValueError, match="outside bounds.position"):
+        TrajectoryProblem(HalfSpace(), pb.body, None, pin.SE3(np.eye(3), np.array([9.0, 0, 0])),
+                          pb.goal, bounds=pb.bounds)

@@ -1,0 +1,147 @@
+"""SQP on box problems, checked by physics residuals recomputed outside the solver."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from stocs_pin.geometry.sdf import HalfSpace
+from stocs_pin.mpcc import InnerMPCC
+from stocs_pin.problem import Bounds, RigidObject, RobotContact, TrajectoryProblem
+from stocs_pin.sqp import ScholtesOptions, SQPOptions, SQPSolver, Status
+
+SIDE = 0.05
+MASS = 0.1
+BODY = RigidObject(MASS, [SIDE / 2] * 3, np.eye(3) * MASS * 2 * SIDE**2 / 12, size=SIDE * np.sqrt(3))
+CORNERS = np.array([[0, 0, 0], [SIDE, 0, 0], [0, SIDE, 0], [SIDE, SIDE, 0]], float)
+UNIT_BOX = Bounds(position=np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]))
+PUSHER = RobotContact(
+    [[0.025, 0, 0.04], [0.02, 0, 0.025], [0.03, 0, 0.025], [0.025, 0, 0.01]], [[0, 1, 0]] * 4, 1.0
+)
+
+
+def box_problem(goal_xyz, robot=None, quasi_dynamic=True, n_steps=11):
+    start = pin.SE3(np.eye(3), np.array([0.5, 0.5, 0.0]))
+    goal = pin.SE3(np.eye(3), np.asarray(goal_xyz, float))
+    return TrajectoryProblem(HalfSpace(), BODY, robot, start, goal, n_steps=n_steps,
+                             quasi_dynamic=quasi_dynamic, bounds=UNIT_BOX)
+
+
+def physics_residuals(mpcc, it):
+    """Newton-Euler residual per step from the solution's forces and its finite-differenced
+    motion (not from the solver's own constraint functions)."""
+    pb, L = mpcc.problem, mpcc.layout
+    z = it.values
+    p_world = it.positions[L.point_step] + np.einsum("nij,nj->ni", it.rotations[L.point_step], mpcc.points)
+    _, normals = pb.environment.evaluate(p_world)
+    forces = z[L.point(L.LAM_N)][:, None] * normals + np.einsum("nk,nkj->nj", z[L.point(L.LAM_F)], mpcc.edges)
+    com = it.positions + np.einsum("tij,j->ti", it.rotations, pb.body.com)
+    F = np.tile(pb.body.mass * pb.gravity, (L.n_steps, 1))
+    M = np.zeros((L.n_steps, 3))
+    np.add.at(F, L.point_step, forces)
+    np.add.at(M, L.point_step, np.cross(p_world - com[L.point_step], forces))
+    if L.n_robot:
+        u = z[L.robot()]
+        dirs = np.concatenate([pb.robot.normals[:, None], mpcc.robot_edges], axis=1)
+        f_robot = np.einsum("tid,tjd->tji", it.rotations, np.einsum("tjk,jkd->tjd", u, dirs))
+        c_world = it.positions[:, None] + np.einsum("tij,rj->tri", it.rotations, pb.robot.points)
+        F += f_robot.sum(axis=1)
+        M += np.cross(c_world - com[:, None], f_robot).sum(axis=1)
+    if pb.quasi_dynamic:
+        v = np.diff(it.positions, axis=0) / pb.dt
+        w = np.array([pin.log3(it.rotations[t] @ it.rotations[t - 1].T) for t in range(1, L.n_steps)]) / pb.dt
+        I_w = it.rotations[1:] @ pb.body.inertia @ np.swapaxes(it.rotations[1:], 1, 2)
+        F[1:] -= pb.body.mass * v / pb.dt
+        M[1:] -= np.einsum("tij,tj->ti", I_w, w) / pb.dt
+    return np.abs(F).max(), np.abs(M).max(), forces
+
+
+def solve(pb, options=None):
+    mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
+    result = SQPSolver(options or SQPOptions()).solve(mpcc, mpcc.initial_iterate())
+    return mpcc, result
+
+
+def test_first_qp_step_gives_the_known_static_solution():
+    """Quasi-static box at rest: the linearisation is exact, so one QP step from zero forces
+    lands on the minimum-norm support lam_n = m g / 4 per corner."""
+    mpcc, res = solve(box_problem([0.5, 0.5, 0.0], quasi_dynamic=False), SQPOptions(max_iterations=1))
+    lam = res.iterate.values[mpcc.layout.point(mpcc.layout.LAM_N)]
+    np.testing.assert_allclose(lam, MASS * 9.81 / 4, atol=1e-6)
+
+
+def test_box_at_rest_quasi_static():
+    mpcc, res = solve(box_problem([0.5, 0.5, 0.0], quasi_dynamic=False))
+    assert res.status is Status.CONVERGED, res.message
+    lam = res.iterate.values[mpcc.layout.point(mpcc.layout.LAM_N)]
+    np.testing.assert_allclose(lam, MASS * 9.81 / 4, atol=1e-6)
+    f_res, m_res, _ = physics_residuals(mpcc, res.iterate)
+    assert f_res <= 1e-6 and m_res <= 1e-6
+    assert res.residuals.complementarity <= 1e-6
+
+
+def test_box_at_rest_quasi_dynamic():
+    mpcc, res = solve(box_problem([0.5, 0.5, 0.0]))
+    assert res.status is Status.CONVERGED, res.message
+    L = mpcc.layout
+    lam = res.iterate.values[L.point(L.LAM_N)].reshape(L.n_steps, 4)
+    # Static balance at t = 0; the others carry the weight up to m v / dt of a motion
+    # no larger than the Scholtes hover eps / lam_n.
+    np.testing.assert_allclose(lam.sum(axis=1), MASS * 9.81, atol=1e-3)
+    np.testing.assert_allclose(lam[0].sum(), MASS * 9.81, atol=1e-6)
+    f_res, m_res, _ = physics_residuals(mpcc, res.iterate)
+    assert f_res <= 1e-6 and m_res <= 1e-6
+    assert np.abs(res.iterate.positions[:, 2]).max() <= 1e-4
+    assert res.residuals.complementarity <= 1e-6 * (1 + 1e-3)
+
+
+def test_box_push_slides_with_friction_on_the_cone_opposing_motion():
+    pb = box_problem([0.5, 0.7, 0.0], robot=PUSHER)
+    mpcc, res = solve(pb)
+    assert res.status is Status.CONVERGED, res.message
+    it, L = res.iterate, mpcc.layout
+    assert np.abs(it.positions[-1] - pb.goal.translation).max() <= pb.goal_tolerance + 1e-9
+    assert np.abs(it.positions[0] - pb.start.translation).max() <= pb.start_tolerance + 1e-9
+    f_res, m_res, forces = physics_residuals(mpcc, it)
+    assert f_res <= 1e-6 and m_res <= 1e-6
+    # Independent complementarity: normal force x distance, per point.
+    z = it.values
+    p_world = it.positions[L.point_step] + np.einsum("nij,nj->ni", it.rotations[L.point_step], mpcc.points)
+    phi = pb.environment.distance(p_world)
+    assert phi.min() >= -1e-9
+    lam_n = z[L.point(L.LAM_N)]
+    assert np.max(lam_n * np.maximum(phi, 0)) <= 1e-6 * (1 + 1e-3)
+    # Sliding steps: friction of loaded points lies on the cone boundary and opposes the
+    # point's velocity (finite-differenced from the poses).
+    moving = L.point_step >= 1
+    velocity = np.zeros_like(p_world)
+    prev = it.positions[L.point_step - 1] + np.einsum("nij,nj->ni", it.rotations[L.point_step - 1], mpcc.points)
+    velocity[moving] = (p_world[moving] - prev[moving]) / pb.dt
+    loaded = moving & (lam_n > 1e-3)
+    assert loaded.sum() >= 8
+    tangential = forces[loaded] - (forces[loaded] @ np.array([0, 0, 1.0]))[:, None] * np.array([0, 0, 1.0])
+    np.testing.assert_allclose(np.abs(z[L.point(L.LAM_F)][loaded].sum(axis=1) - pb.friction * lam_n[loaded]), 0,
+                               atol=1e-4)
+    cosine = np.einsum("nj,nj->n", tangential, velocity[loaded]) / (
+        np.linalg.norm(tangential, axis=1) * np.linalg.norm(velocity[loaded], axis=1))
+    assert np.all(cosine <= -0.99)
+
+
+def test_lifting_without_a_robot_is_reported_not_faked():
+    pb = box_problem([0.5, 0.5, 0.1])
+    mpcc, res = solve(pb, SQPOptions(max_iterations=8))
+    assert res.status in (Status.INFEASIBLE, Status.ITERATION_LIMIT, Status.NUMERICAL_FAILURE)
+    assert not res.converged
+    assert res.message
+
+
+def test_options_are_validated():
+    with pytest.raises(ValueError, match="eps_min"):
+        ScholtesOptions(eps_initial=1e-6, eps_min=1e-4)
+    with pytest.raises(ValueError, match="reduction"):
+        ScholtesOptions(reduction=1.5)
+    with pytest.raises(ValueError, match="max_iterations"):
+        SQPOptions(max_iterations=0)
+    with pytest.raises(ValueError, match="armijo"):
+        SQPOptions(armijo=2.0)
+    assert ScholtesOptions(eps_initial=1e-2, eps_min=1e-6, reduction=0.1).schedule() == pytest.approx(
+        [1e-2, 1e-3, 1e-4, 1e-5, 1e-6])
