@@ -263,6 +263,7 @@ class InnerMPCC:
             self.robot_dirs = np.concatenate([problem.robot.normals[:, None, :], self.robot_edges], axis=1)
             self.robot_arm = problem.robot.points - problem.body.com  # (n_r, 3)
             self.robot_moment_dirs = np.cross(self.robot_arm[:, None, :], self.robot_dirs)
+        self.fixed_zero: np.ndarray | None = None  # boolean mask, set while polishing
         self.normals = np.zeros((self.layout.n_points, 3))
         self.normals[:, 2] = 1.0
         self.edges = pyramid_edges(self.normals, k)
@@ -310,6 +311,15 @@ class InnerMPCC:
         # The object starts at rest: no twist at t = 0.
         lo[vel[0]] = hi[vel[0]] = 0.0
         lo[ang[0]] = hi[ang[0]] = 0.0
+        self._force_and_slack_bounds(lo, hi)
+        if self.fixed_zero is not None:  # polishing: one member of each pair pinned at 0
+            hi[self.fixed_zero] = 0.0
+            lo[self.fixed_zero] = np.minimum(lo[self.fixed_zero], 0.0)
+        return lo, hi
+
+    def _force_and_slack_bounds(self, lo, hi) -> None:
+        """Force boxes and the sign of slacks and slip multipliers, in place."""
+        L, pb = self.layout, self.problem
         flo, fhi = pb.bounds.force
         if L.n_robot:
             idx = L.robot().ravel()
@@ -321,7 +331,6 @@ class InnerMPCC:
             if L.sliding:
                 slacks += [L.point(L.GAMMA), L.point(L.S_SLIP).ravel()]
             lo[np.concatenate(slacks)] = 0.0
-        return lo, hi
 
     def slack_mask(self) -> np.ndarray:
         return self.layout.slack_mask()
@@ -353,9 +362,26 @@ class InnerMPCC:
         if positions is None or rotations is None:
             positions, rotations = interpolate_poses(pb.start, pb.goal, pb.n_steps)
         it = Iterate(np.array(positions, float), np.array(rotations, float), np.zeros(self.layout.size))
+        self.set_twists_from_poses(it)
         self.refresh_frames(it)
         self.reset_slacks(it, np.arange(self.layout.n_points))
         return it
+
+    def set_twists_from_poses(self, it: Iterate) -> None:
+        """Twists that satisfy backward Euler exactly for the iterate's poses.
+
+        Starting consistent matters: with zero twists every slip multiplier starts at 0 and
+        the first linearisation says nothing about sliding friction.
+        """
+        L, dt = self.layout, self.problem.dt
+        v = np.zeros((L.n_steps, 3))
+        w = np.zeros((L.n_steps, 3))
+        v[1:] = np.diff(it.positions, axis=0) / dt
+        for t in range(1, L.n_steps):  # loop over time steps only
+            w[t] = pin.log3(it.rotations[t] @ it.rotations[t - 1].T) / dt
+        lo, hi = self.bounds()
+        it.values[L.step(VEL)] = np.clip(v, lo[L.step(VEL)], hi[L.step(VEL)])
+        it.values[L.step(ANG)] = np.clip(w, lo[L.step(ANG)], hi[L.step(ANG)])
 
     def transfer(self, old: "InnerMPCC", it: Iterate) -> Iterate:
         """Map an iterate of ``old`` (a subset index set, extended by appending) to this one.

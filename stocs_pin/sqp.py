@@ -59,12 +59,19 @@ class ScholtesOptions:
         reduction: factor between stages, in (0, 1). Default 0.01.
         stage_tolerance: scaled feasibility tolerance of the intermediate stages (looser
             than the final one, since they only warm-start the next). Default 1e-5.
+        polish: after a converged stage with eps <= polish_below, try to fix one member
+            of each pair at zero and solve for exact complementarity. Default True.
+        polish_below: largest eps at which polishing is tried. Default 1e-4.
+        polish_iterations: QP budget of one polishing attempt. Default 3.
     """
 
     eps_initial: float = 1e-4
     eps_min: float = 1e-6
     reduction: float = 0.01
     stage_tolerance: float = 1e-5
+    polish: bool = True
+    polish_below: float = 1e-4
+    polish_iterations: int = 3
 
     def __post_init__(self):
         if not (0 < self.eps_min <= self.eps_initial):
@@ -259,10 +266,13 @@ class SQPSolver:
 
     # ------------------------------------------------------------------ merit
     def _violation(self, mpcc: InnerMPCC, it: Iterate, eps: float) -> tuple[float, float]:
-        """(l1, inf) norms of the scaled violation of all nonlinear rows."""
+        """(l1, inf) norms of the scaled violation of all rows and variable bounds."""
         ceq, cin, lo, hi = mpcc.evaluate(it, eps)
         es, ins = mpcc.row_scales()
-        v = np.concatenate([np.abs(ceq) * es, np.maximum(0.0, np.maximum(cin - hi, lo - cin)) * ins])
+        zlo, zhi = mpcc.bounds()
+        z = it.values
+        bound = np.maximum(0.0, np.maximum(zlo - z, z - zhi)) / mpcc.variable_scale()
+        v = np.concatenate([np.abs(ceq) * es, np.maximum(0.0, np.maximum(cin - hi, lo - cin)) * ins, bound])
         if not np.all(np.isfinite(v)):
             return np.inf, np.inf
         return float(v.sum()), float(v.max()) if len(v) else 0.0
@@ -312,6 +322,11 @@ class SQPSolver:
     ) -> SQPResult:
         """Solve ``mpcc`` from ``iterate`` down the Scholtes schedule.
 
+        After each converged stage with ``eps <= scholtes.polish_below`` the solver tries
+        to *polish*: it fixes the smaller member (relative to its typical magnitude) of
+        every complementarity pair at zero and solves the remaining smooth feasibility
+        problem; on success complementarity holds exactly, else the schedule goes on.
+
         Args:
             mpcc: the inner problem.
             iterate: starting point (not modified).
@@ -322,10 +337,60 @@ class SQPSolver:
         opts = self.options
         budget = opts.max_iterations if max_iterations is None else int(max_iterations)
         schedule = opts.scholtes.schedule(eps_start)
-        timings = Timings()
-        history: list[IterationLog] = []
+        run = _Run(budget=budget)
         t_start = time.perf_counter()
         it = iterate.copy()
+        if opts.verbose:
+            log.info("%4s %9s %10s %10s %9s %6s %8s %7s", "iter", "eps", "merit", "viol", "step",
+                     "alpha", "qp_iter", "qp_ms")
+        status, message, eps, polished = Status.ITERATION_LIMIT, "", schedule[0], False
+        for stage, eps in enumerate(schedule):
+            final = stage == len(schedule) - 1
+            tol = opts.tolerance if final else max(opts.tolerance, opts.scholtes.stage_tolerance)
+            status, message, it = self._run_stage(mpcc, it, eps, tol, run)
+            if status is not Status.CONVERGED:
+                break
+            if opts.scholtes.polish and eps <= opts.scholtes.polish_below and run.budget > run.used:
+                mpcc.fixed_zero = self._polish_mask(mpcc, it)
+                try:
+                    p_status, _, p_it = self._run_stage(
+                        mpcc, it, eps, opts.tolerance, run, limit=opts.scholtes.polish_iterations
+                    )
+                finally:
+                    mpcc.fixed_zero = None
+                if p_status is Status.CONVERGED:
+                    it, polished = p_it, True
+                    break
+        t0 = time.perf_counter()
+        mpcc.refresh_frames(it)
+        res = residuals(mpcc, it, eps)
+        run.timings.assembly += time.perf_counter() - t0
+        timings = run.timings
+        timings.other = max(0.0, time.perf_counter() - t_start - timings.qp - timings.assembly)
+        if polished:
+            message = "polished: complementarity exact"
+        return SQPResult(status, it, run.used, eps, res, timings, run.history, message)
+
+    @staticmethod
+    def _polish_mask(mpcc: InnerMPCC, it: Iterate) -> np.ndarray:
+        """Variables to fix at zero: the relatively smaller member of each pair."""
+        a, b = mpcc.complementarity_pairs()
+        scale = mpcc.variable_scale()
+        z = it.values
+        a_smaller = z[a] / scale[a] <= z[b] / scale[b]
+        mask = np.zeros(mpcc.layout.size, dtype=bool)
+        mask[a[a_smaller]] = True
+        mask[b[~a_smaller]] = True
+        return mask
+
+    def _run_stage(self, mpcc: InnerMPCC, it: Iterate, eps: float, tol: float, run: "_Run",
+                   limit: int | None = None):
+        """SQP iterations at fixed eps until the scaled violation is <= tol.
+
+        Returns ``(status, message, iterate)``; ``run`` accumulates counts and timings.
+        """
+        opts = self.options
+        timings = run.timings
         weights = opts.proximal_weight / mpcc.variable_scale() ** 2
         # Slacks are fixed by their defining equalities: weighing them in the step norm
         # would reward spreading force over cancelling pyramid edges and hovering.
@@ -333,37 +398,23 @@ class SQPSolver:
         # Prefer changing forces over changing the motion: otherwise the smallest step
         # trades support force for a slow "sinking" velocity in the m v / dt term.
         weights[mpcc.motion_mask()] *= opts.motion_weight
-        n_iter = 0
-        status, message = Status.ITERATION_LIMIT, ""
-        stage = 0
-        eps = schedule[0]
-        if opts.verbose:
-            log.info("%4s %9s %10s %10s %9s %6s %8s %7s", "iter", "eps", "merit", "viol", "step", "alpha", "qp_iter", "qp_ms")
+        n = mpcc.layout.size
+        used_here = 0
         while True:
-            final = stage == len(schedule) - 1
-            tol = opts.tolerance if final else max(opts.tolerance, opts.scholtes.stage_tolerance)
             t0 = time.perf_counter()
             mpcc.refresh_frames(it)
             merit0, viol0 = self._violation(mpcc, it, eps)
             timings.assembly += time.perf_counter() - t0
             if not np.isfinite(merit0):
-                status, message = Status.NUMERICAL_FAILURE, "non-finite constraint values"
-                break
+                return Status.NUMERICAL_FAILURE, "non-finite constraint values", it
             if viol0 <= tol:
-                if final:
-                    status = Status.CONVERGED
-                    break
-                stage += 1
-                eps = schedule[stage]
-                continue
-            if n_iter >= budget:
-                status, message = Status.ITERATION_LIMIT, f"QP budget of {budget} used"
-                break
+                return Status.CONVERGED, "", it
+            if run.used >= run.budget or (limit is not None and used_here >= limit):
+                return Status.ITERATION_LIMIT, f"QP budget of {run.budget} used", it
             t0 = time.perf_counter()
             ceq, Jeq, cin, Jin, lo, hi = mpcc.linearize(it, eps)
             es, ins = mpcc.row_scales()
             dlo, dhi = mpcc.step_bounds(it, opts.max_translation_step, opts.max_rotation_step)
-            n = mpcc.layout.size
             n_eq, n_comp = Jeq.shape[0], len(mpcc.complementarity_pairs()[0])
             n_el = n_eq + n_comp
             # Elastic variables e (free, quadratic penalty) on the equality and the
@@ -371,27 +422,24 @@ class SQPSolver:
             # much slower closest-feasible mode, and add no inequality rows.
             A = sp.hstack([sp.diags(es) @ Jeq, sp.identity(n_eq), sp.csc_matrix((n_eq, n_comp))]).tocsc()
             b = -es * ceq
-            Jin_s = sp.diags(ins) @ Jin
             el_in = sp.vstack([
                 sp.hstack([sp.csc_matrix((n_comp, n_eq)), -sp.identity(n_comp)]),
                 sp.csc_matrix((Jin.shape[0] - n_comp, n_el)),
             ])
             C = sp.vstack([
-                sp.hstack([Jin_s, el_in]),
+                sp.hstack([sp.diags(ins) @ Jin, el_in]),
                 sp.hstack([sp.identity(n), sp.csc_matrix((n, n_el))]),
             ]).tocsc()
-            l_in = np.where(lo <= -INF, -INF, ins * (lo - cin))
-            u_in = np.where(hi >= INF, INF, ins * (hi - cin))
-            l_all = np.concatenate([l_in, dlo])
-            u_all = np.concatenate([u_in, dhi])
+            l_all = np.concatenate([np.where(lo <= -INF, -INF, ins * (lo - cin)), dlo])
+            u_all = np.concatenate([np.where(hi >= INF, INF, ins * (hi - cin)), dhi])
             H = sp.diags(np.concatenate([weights, np.full(n_el, opts.elastic_weight)])).tocsc()
             timings.assembly += time.perf_counter() - t0
             if not (np.all(np.isfinite(A.data)) and np.all(np.isfinite(C.data)) and np.all(np.isfinite(b))):
-                status, message = Status.NUMERICAL_FAILURE, "non-finite Jacobian"
-                break
-            results, qp_time, elastic = self._solve_qp(H, A, b, C, l_all, u_all)
+                return Status.NUMERICAL_FAILURE, "non-finite Jacobian", it
+            results, qp_time, _ = self._solve_qp(H, A, b, C, l_all, u_all)
             timings.qp += qp_time
-            n_iter += 1
+            run.used += 1
+            used_here += 1
             qp_status = results.info.status
             d = np.asarray(results.x)[:n]
             if qp_status not in (
@@ -399,8 +447,7 @@ class SQPSolver:
                 proxsuite.proxqp.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE,
                 proxsuite.proxqp.PROXQP_MAX_ITER_REACHED,
             ) or not np.all(np.isfinite(d)):
-                status, message = Status.NUMERICAL_FAILURE, f"QP failed with status {qp_status}"
-                break
+                return Status.NUMERICAL_FAILURE, f"QP failed with status {qp_status}", it
             # Backtracking on the l1 merit.
             t0 = time.perf_counter()
             alpha, accepted = 1.0, False
@@ -412,24 +459,28 @@ class SQPSolver:
                     break
                 alpha *= 0.5
             timings.other += time.perf_counter() - t0
-            scaled_step = float(np.max(np.abs(d) / mpcc.variable_scale())) if n else 0.0
             entry = IterationLog(
-                n_iter, eps, viol0, merit0, scaled_step, alpha if accepted else 0.0,
-                str(qp_status).rsplit(".", 1)[-1], int(results.info.iter), qp_time,
+                run.used, eps, viol0, merit0, float(np.max(np.abs(d) / mpcc.variable_scale())),
+                alpha if accepted else 0.0, str(qp_status).rsplit(".", 1)[-1],
+                int(results.info.iter), qp_time,
             )
-            history.append(entry)
+            run.history.append(entry)
             if opts.verbose:
-                log.info(
-                    "%4d %9.1e %10.3e %10.3e %9.2e %6.3f %8d %7.1f", entry.iteration, eps, merit0,
-                    viol0, scaled_step, entry.alpha, entry.qp_iterations, 1e3 * qp_time,
-                )
+                log.info("%4d %9.1e %10.3e %10.3e %9.2e %6.3f %8d %7.1f", entry.iteration, eps, merit0,
+                         viol0, entry.step_norm, entry.alpha, entry.qp_iterations, 1e3 * qp_time)
             if not accepted:
-                status, message = Status.INFEASIBLE, "line search failed to reduce the violation"
-                break
+                if viol0 <= 10.0 * tol:
+                    # At the noise floor of the QP's own tolerance no step can help.
+                    return Status.CONVERGED, "stalled within 10x the tolerance", it
+                return Status.INFEASIBLE, "line search failed to reduce the violation", it
             it = trial
-        t0 = time.perf_counter()
-        mpcc.refresh_frames(it)
-        res = residuals(mpcc, it, eps)
-        timings.assembly += time.perf_counter() - t0
-        timings.other = max(0.0, time.perf_counter() - t_start - timings.qp - timings.assembly)
-        return SQPResult(status, it, n_iter, eps, res, timings, history, message)
+
+
+@dataclass
+class _Run:
+    """Counters shared by the stages of one solve."""
+
+    budget: int
+    used: int = 0
+    timings: Timings = field(default_factory=Timings)
+    history: list = field(default_factory=list)
