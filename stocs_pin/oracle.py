@@ -1,0 +1,213 @@
+"""Contact-selection oracles of STOCS (the paper's Alg. 2 and its variants).
+
+Index sets are per-time-step integer arrays of indices into the object's point cloud
+``P`` (object frame). They only grow: an oracle returns the old indices followed by the
+new ones, which is what :meth:`stocs_pin.mpcc.InnerMPCC.transfer` relies on.
+
+=========================  ==================================================================
+oracle                     adds to ``Y_t``
+=========================  ==================================================================
+``MVO``                    the closest / deepest point of every step, at every step
+``TAMVO``                  the closest point of step t, at t only
+``TAMVO_SD``               also the closest points of ``X_t`` perturbed by ``+-n_s`` along
+                           the 6 tangent directions (12 perturbations per magnitude)
+``TAMVO_TS``               the closest points of the steps ``t' in [t - n_t, t + n_t]``
+``TAMVO_SD_TS``            both (the paper's default and ours)
+``ALL``                    every point of P at every step (plain CITO)
+=========================  ==================================================================
+
+A point is a candidate only if its signed distance is below ``d_max``, and it is not added
+to ``Y_t`` if it lies within ``uniqueness`` (object frame) of a point already there.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+from .geometry.sdf import SignedDistanceField
+
+
+class OracleKind(enum.Enum):
+    """Which oracle; see the module docstring for the maths."""
+
+    MVO = "MVO"
+    TAMVO = "TAMVO"
+    TAMVO_SD = "TAMVO+SD"
+    TAMVO_TS = "TAMVO+TS"
+    TAMVO_SD_TS = "TAMVO+SD+TS"
+    ALL = "ALL"
+
+    @classmethod
+    def parse(cls, text: str) -> "OracleKind":
+        key = text.strip().upper().replace("_", "+").replace("-", "+")
+        for kind in cls:
+            if kind.value == key:
+                return kind
+        raise ValueError(f"unknown oracle {text!r}; choose one of {[k.value for k in cls]}")
+
+    @property
+    def spatial_disturbance(self) -> bool:
+        return self in (OracleKind.TAMVO_SD, OracleKind.TAMVO_SD_TS)
+
+    @property
+    def time_smoothing(self) -> bool:
+        return self in (OracleKind.TAMVO_TS, OracleKind.TAMVO_SD_TS)
+
+
+@dataclass(frozen=True)
+class OracleOptions:
+    """Parameters of the oracles (defaults: the paper's).
+
+    Attributes:
+        kind: which oracle. Default TAMVO+SD+TS.
+        d_max: largest signed distance of a candidate point, m. Default 1e-2.
+        uniqueness: points closer than this to an index point are not added, m. Default 1e-3.
+        time_smoothing: ``n_t``, steps on each side shared by TS. Default 1.
+        spatial_disturbances: magnitudes ``N_s`` of the SD perturbations (m for
+            translations, rad for rotations). Default (1e-2,).
+    """
+
+    kind: OracleKind = OracleKind.TAMVO_SD_TS
+    d_max: float = 1e-2
+    uniqueness: float = 1e-3
+    time_smoothing: int = 1
+    spatial_disturbances: tuple[float, ...] = field(default_factory=lambda: (1e-2,))
+
+    def __post_init__(self):
+        if isinstance(self.kind, str):
+            object.__setattr__(self, "kind", OracleKind.parse(self.kind))
+        if not np.isfinite(self.d_max):
+            raise ValueError(f"d_max must be finite, got {self.d_max}")
+        if not self.uniqueness >= 0:
+            raise ValueError(f"uniqueness must be >= 0, got {self.uniqueness}")
+        if int(self.time_smoothing) != self.time_smoothing or self.time_smoothing < 0:
+            raise ValueError(f"time_smoothing must be an integer >= 0, got {self.time_smoothing}")
+        disturbances = tuple(float(v) for v in self.spatial_disturbances)
+        if any(not (np.isfinite(v) and v > 0) for v in disturbances):
+            raise ValueError(f"spatial_disturbances must be positive, got {disturbances}")
+        object.__setattr__(self, "spatial_disturbances", disturbances)
+
+
+class ClosestPoints:
+    """Closest / deepest cloud point for batches of poses: exact, vectorised.
+
+    Uses the geometry layer's pruned query when available, else a chunked brute force.
+    """
+
+    def __init__(self, cloud: np.ndarray, environment: SignedDistanceField):
+        self.cloud = np.ascontiguousarray(cloud, dtype=np.float64)
+        self.environment = environment
+        self._query = None
+        try:  # the pruned hierarchy of the geometry layer
+            from .geometry.query import ClosestPointQuery
+
+            self._query = ClosestPointQuery(self.cloud, environment)
+        except ImportError:
+            self._query = None
+
+    def __call__(self, rotations: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return ``(min_phi (B,), argmin index (B,))`` for poses ``R (B,3,3)``, ``x (B,3)``."""
+        if self._query is not None:
+            res = self._query.query((rotations, positions))
+            return np.asarray(res.phi), np.asarray(res.index)
+        B, n = len(positions), len(self.cloud)
+        chunk = max(1, int(2_000_000 // max(n, 1)))
+        dist = np.empty(B)
+        index = np.empty(B, dtype=np.int64)
+        for s in range(0, B, chunk):  # chunks of poses bound the memory; no loop over points
+            R, x = rotations[s : s + chunk], positions[s : s + chunk]
+            world = np.einsum("bij,nj->bni", R, self.cloud) + x[:, None, :]
+            phi = self.environment.distance(world.reshape(-1, 3)).reshape(len(x), n)
+            index[s : s + chunk] = np.argmin(phi, axis=1)
+            dist[s : s + chunk] = phi[np.arange(len(x)), index[s : s + chunk]]
+        return dist, index
+
+    def deepest_penetration(self, rotations: np.ndarray, positions: np.ndarray) -> float:
+        """``max(0, -min phi)`` over the whole cloud and all poses, m."""
+        dist, _ = self(rotations, positions)
+        return float(max(0.0, -dist.min()))
+
+
+def _disturbed_poses(rotations, positions, magnitudes):
+    """The 12 perturbations per magnitude of each pose: +-n along world x, y, z and
+    +-n rad about the object's own axes. Returns arrays (T, D, 3, 3), (T, D, 3)."""
+    T = len(positions)
+    Rs, xs = [], []
+    for n in magnitudes:
+        for axis in range(3):
+            for sign in (1.0, -1.0):
+                step = np.zeros(3)
+                step[axis] = sign * n
+                Rs.append(rotations)
+                xs.append(positions + step)
+                rot = pin.exp3(step)
+                Rs.append(rotations @ rot)
+                xs.append(positions)
+    D = len(Rs)
+    return np.stack(Rs, axis=1).reshape(T, D, 3, 3), np.stack(xs, axis=1).reshape(T, D, 3)
+
+
+def select(
+    options: OracleOptions,
+    closest: ClosestPoints,
+    rotations: np.ndarray,
+    positions: np.ndarray,
+    index_sets: list[np.ndarray],
+) -> list[np.ndarray]:
+    """One oracle call: ``index_sets`` (per step, cloud indices) grown by the oracle.
+
+    Args:
+        options: oracle kind and parameters.
+        closest: closest-point query of the object's cloud against the environment.
+        rotations, positions: the current poses, (T, 3, 3) and (T, 3).
+        index_sets: the previous index sets Y^{k-1}_t.
+    """
+    T = len(positions)
+    cloud = closest.cloud
+    if options.kind is OracleKind.ALL:
+        everything = np.arange(len(cloud))
+        return [_append_unique(cloud, old, everything, -1.0) for old in index_sets]
+    # Candidates per step (Alg. 2, lines 3-12), all poses in one batched query.
+    R_all, x_all = [rotations[:, None]], [positions[:, None]]
+    if options.kind.spatial_disturbance:
+        Rd, xd = _disturbed_poses(rotations, positions, options.spatial_disturbances)
+        R_all.append(Rd)
+        x_all.append(xd)
+    R_all = np.concatenate(R_all, axis=1)
+    x_all = np.concatenate(x_all, axis=1)
+    n_per = R_all.shape[1]
+    dist, index = closest(R_all.reshape(-1, 3, 3), x_all.reshape(-1, 3))
+    dist, index = dist.reshape(T, n_per), index.reshape(T, n_per)
+    candidates = [index[t][dist[t] < options.d_max] for t in range(T)]
+    if options.kind is OracleKind.MVO:
+        shared = np.concatenate(candidates) if candidates else np.zeros(0, np.int64)
+        candidates = [shared] * T
+    elif options.kind.time_smoothing:
+        n_t = options.time_smoothing
+        candidates = [
+            np.concatenate(candidates[max(0, t - n_t) : min(T, t + n_t + 1)]) for t in range(T)
+        ]
+    return [_append_unique(cloud, index_sets[t], candidates[t], options.uniqueness) for t in range(T)]
+
+
+def _append_unique(cloud: np.ndarray, old: np.ndarray, new: np.ndarray, eps: float) -> np.ndarray:
+    """``old`` followed by the points of ``new`` farther than ``eps`` from every kept point
+    (first occurrence wins; eps < 0 keeps all distinct indices)."""
+    old = np.asarray(old, dtype=np.int64)
+    new = np.unique(np.asarray(new, dtype=np.int64))
+    new = new[~np.isin(new, old)]
+    if eps < 0 or len(new) == 0:
+        return np.concatenate([old, new])
+    kept = list(old)
+    kept_pts = cloud[old] if len(old) else np.zeros((0, 3))
+    for i in new:  # a handful of candidates per step: not a hot loop over the cloud
+        p = cloud[i]
+        if len(kept_pts) and np.min(np.linalg.norm(kept_pts - p, axis=1)) <= eps:
+            continue
+        kept.append(i)
+        kept_pts = np.vstack([kept_pts, p])
+    return np.asarray(kept, dtype=np.int64)

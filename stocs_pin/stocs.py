@@ -1,0 +1,339 @@
+"""The STOCS exchange loop (the paper's Alg. 1) and its result.
+
+Outer iteration k: the oracle grows the index sets ``Y^k_t`` (new points start with zero
+force, existing variables keep their values), the inner MPCC ``P(Y^k)`` is solved by our
+SQP from the previous iterate with a QP budget that grows with k, and the loop stops when
+the SQP has converged *and* the deepest penetration of the **whole** point cloud over the
+trajectory is within tolerance. The paper's line search between the old and the new
+iterate (Alg. 1, line 13) is the SQP's own backtracking on the l1 merit of ``P(Y^k)``,
+which starts from the transferred old iterate and accepts only merit decreases.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from .mpcc import InnerMPCC, Iterate
+from .oracle import ClosestPoints, OracleOptions, select
+from .problem import TrajectoryProblem
+from .sqp import SQPOptions, SQPSolver, Status
+
+log = logging.getLogger(__name__)
+
+RESULT_FORMAT = "stocs_pin.result/1"
+
+
+@dataclass(frozen=True)
+class StocsOptions:
+    """Settings of :func:`solve`.
+
+    Attributes:
+        oracle: contact-selection oracle and its parameters.
+        sqp: inner solver settings.
+        max_outer_iterations: outer iteration cap. Default 20.
+        inner_iterations: QP budget of the first outer iteration. Default 12.
+        inner_iterations_growth: extra QPs allowed per further outer iteration. Default 4.
+        penetration_tolerance: largest accepted penetration of any cloud point at any step,
+            m. Default 1e-3 (1 mm).
+        verbose: log one line per outer iteration at INFO level.
+    """
+
+    oracle: OracleOptions = field(default_factory=OracleOptions)
+    sqp: SQPOptions = field(default_factory=SQPOptions)
+    max_outer_iterations: int = 20
+    inner_iterations: int = 12
+    inner_iterations_growth: int = 4
+    penetration_tolerance: float = 1e-3
+    verbose: bool = False
+
+    def __post_init__(self):
+        for name in ("max_outer_iterations", "inner_iterations"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.inner_iterations_growth < 0:
+            raise ValueError(f"inner_iterations_growth must be >= 0, got {self.inner_iterations_growth}")
+        if not self.penetration_tolerance > 0:
+            raise ValueError(f"penetration_tolerance must be > 0, got {self.penetration_tolerance}")
+
+
+@dataclass
+class OuterIterationLog:
+    """Statistics of one outer iteration."""
+
+    iteration: int
+    index_points: float
+    """Average number of index points per time step after the oracle."""
+    sqp_iterations: int
+    sqp_status: str
+    penetration: float
+    """Deepest penetration of the whole cloud over the trajectory, m."""
+    complementarity: float
+    balance: float
+    time: float
+
+
+@dataclass
+class StocsResult:
+    """The planned trajectory and how it was found.
+
+    Arrays are per time step t = 0..T-1. Poses are ``oMb`` placements; ``pose_array`` rows
+    are ``[x, y, z, qx, qy, qz, qw]`` (Pinocchio quaternion order). Twists are
+    ``[v, w]`` in the world frame. Forces are world-frame vectors in N applied *to the
+    object*.
+    """
+
+    success: bool
+    status: str
+    message: str
+    pose_array: np.ndarray  # (T, 7)
+    twists: np.ndarray  # (T, 6)
+    robot_points: np.ndarray  # (T, n_r, 3) world
+    robot_forces: np.ndarray  # (T, n_r, 3) world
+    contact_indices: list[np.ndarray]  # per step: cloud indices of the index set
+    contact_points: list[np.ndarray]  # per step (n_t, 3) world points of the index set
+    contact_forces: list[np.ndarray]  # per step (n_t, 3) world forces
+    index_history: list[list[np.ndarray]]  # per outer iteration, per step, cloud indices
+    iterations: list[OuterIterationLog]
+    penetration: float
+    complementarity: float
+    balance_force: float
+    balance_torque: float
+    time: float
+
+    @property
+    def poses(self) -> list[pin.SE3]:
+        return [pin.XYZQUATToSE3(row) for row in self.pose_array]
+
+    @property
+    def outer_iterations(self) -> int:
+        return len(self.iterations)
+
+    def active_contacts(self, threshold: float = 1e-6) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per step, the index points whose force magnitude exceeds ``threshold`` N."""
+        out = []
+        for p, f in zip(self.contact_points, self.contact_forces):
+            keep = np.linalg.norm(f, axis=1) > threshold
+            out.append((p[keep], f[keep]))
+        return out
+
+    def summary(self) -> dict:
+        return {
+            "format": RESULT_FORMAT,
+            "success": self.success,
+            "status": self.status,
+            "message": self.message,
+            "n_steps": int(len(self.pose_array)),
+            "outer_iterations": self.outer_iterations,
+            "average_index_points": float(np.mean([len(i) for i in self.contact_indices])),
+            "penetration": self.penetration,
+            "complementarity": self.complementarity,
+            "balance_force": self.balance_force,
+            "balance_torque": self.balance_torque,
+            "time": self.time,
+            "iterations": [asdict(it) for it in self.iterations],
+        }
+
+    # ------------------------------------------------------------------ I/O
+    def save(self, path: str | os.PathLike) -> tuple[Path, Path]:
+        """Write ``path.npz`` (arrays) and ``path.json`` (summary) atomically, no pickle.
+
+        Ragged per-step lists are stored concatenated with their offsets.
+        """
+        base = Path(path)
+        if base.suffix in (".npz", ".json"):
+            base = base.with_suffix("")
+        base.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {
+            "pose_array": self.pose_array,
+            "twists": self.twists,
+            "robot_points": self.robot_points,
+            "robot_forces": self.robot_forces,
+        }
+        arrays.update(_pack("contact_indices", self.contact_indices))
+        arrays.update(_pack("contact_points", self.contact_points, width=3))
+        arrays.update(_pack("contact_forces", self.contact_forces, width=3))
+        flat_hist = [idx for outer in self.index_history for idx in outer]
+        arrays.update(_pack("index_history", flat_hist))
+        arrays["index_history_steps"] = np.array([len(o) for o in self.index_history], dtype=np.int64)
+        npz_path, json_path = base.with_suffix(".npz"), base.with_suffix(".json")
+        _atomic_write(npz_path, lambda f: np.savez(f, **arrays))
+        _atomic_write(json_path, lambda f: f.write(json.dumps(self.summary(), indent=2).encode()))
+        return npz_path, json_path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "StocsResult":
+        base = Path(path)
+        if base.suffix in (".npz", ".json"):
+            base = base.with_suffix("")
+        npz_path, json_path = base.with_suffix(".npz"), base.with_suffix(".json")
+        for p in (npz_path, json_path):
+            if not p.is_file():
+                raise FileNotFoundError(f"result file {p} does not exist")
+        try:
+            summary = json.loads(json_path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{json_path}: not valid JSON ({exc})") from exc
+        if summary.get("format") != RESULT_FORMAT:
+            raise ValueError(f"{json_path}: key 'format' must be {RESULT_FORMAT!r}, got {summary.get('format')!r}")
+        with np.load(npz_path, allow_pickle=False) as data:
+            d = {k: data[k] for k in data.files}
+        hist_flat = _unpack("index_history", d)
+        hist, pos = [], 0
+        for n in d["index_history_steps"]:
+            hist.append(hist_flat[pos : pos + n])
+            pos += n
+        return cls(
+            success=bool(summary["success"]),
+            status=summary["status"],
+            message=summary["message"],
+            pose_array=d["pose_array"],
+            twists=d["twists"],
+            robot_points=d["robot_points"],
+            robot_forces=d["robot_forces"],
+            contact_indices=_unpack("contact_indices", d),
+            contact_points=_unpack("contact_points", d),
+            contact_forces=_unpack("contact_forces", d),
+            index_history=hist,
+            iterations=[OuterIterationLog(**it) for it in summary["iterations"]],
+            penetration=summary["penetration"],
+            complementarity=summary["complementarity"],
+            balance_force=summary["balance_force"],
+            balance_torque=summary["balance_torque"],
+            time=summary["time"],
+        )
+
+
+def _pack(name: str, items: list[np.ndarray], width: int | None = None) -> dict:
+    lengths = np.array([len(a) for a in items], dtype=np.int64)
+    if width is None:
+        flat = np.concatenate([np.asarray(a, dtype=np.int64) for a in items]) if items else np.zeros(0, np.int64)
+    else:
+        flat = np.concatenate([np.asarray(a, dtype=np.float64).reshape(-1, width) for a in items]) if items \
+            else np.zeros((0, width))
+    return {f"{name}_flat": flat, f"{name}_lengths": lengths}
+
+
+def _unpack(name: str, d: dict) -> list[np.ndarray]:
+    flat, lengths = d[f"{name}_flat"], d[f"{name}_lengths"]
+    ends = np.cumsum(lengths)
+    return [flat[e - n : e] for n, e in zip(lengths, ends)]
+
+
+def _atomic_write(path: Path, writer) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            writer(f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def solve(
+    problem: TrajectoryProblem,
+    cloud: np.ndarray,
+    options: StocsOptions | None = None,
+) -> StocsResult:
+    """Plan a trajectory with STOCS.
+
+    Args:
+        problem: the trajectory problem (environment, object, robot contact, start/goal).
+        cloud: the object's surface point cloud, (n, 3) in the object frame.
+        options: settings (default :class:`StocsOptions`).
+    """
+    opts = options or StocsOptions()
+    cloud = np.ascontiguousarray(cloud, dtype=np.float64)
+    if cloud.ndim != 2 or cloud.shape[1] != 3 or len(cloud) == 0:
+        raise ValueError(f"cloud must be a non-empty (n, 3) array, got shape {cloud.shape}")
+    if not np.all(np.isfinite(cloud)):
+        raise ValueError("cloud must be finite")
+    t_start = time.perf_counter()
+    closest = ClosestPoints(cloud, problem.environment)
+    T = problem.n_steps
+    index_sets = [np.zeros(0, dtype=np.int64) for _ in range(T)]
+    mpcc = InnerMPCC(problem, [cloud[i] for i in index_sets])
+    it = mpcc.initial_iterate()
+    solver = SQPSolver(opts.sqp)
+    history: list[list[np.ndarray]] = []
+    logs: list[OuterIterationLog] = []
+    status, message, success = Status.ITERATION_LIMIT, "outer iteration limit reached", False
+    sqp_res = None
+    if opts.verbose:
+        log.info("%5s %8s %5s %10s %10s %10s %8s", "outer", "idx/step", "QPs", "penetr.", "compl.",
+                 "balance", "time")
+    for k in range(1, opts.max_outer_iterations + 1):
+        t_iter = time.perf_counter()
+        new_sets = select(opts.oracle, closest, it.rotations, it.positions, index_sets)
+        grew = any(len(n) > len(o) for n, o in zip(new_sets, index_sets))
+        if grew or k == 1:
+            new_mpcc = InnerMPCC(problem, [cloud[i] for i in new_sets])
+            it = new_mpcc.transfer(mpcc, it)
+            mpcc, index_sets = new_mpcc, new_sets
+        history.append([i.copy() for i in index_sets])
+        budget = opts.inner_iterations + opts.inner_iterations_growth * (k - 1)
+        sqp_res = solver.solve(mpcc, it, max_iterations=budget)
+        if sqp_res.status is Status.NUMERICAL_FAILURE:
+            status, message = sqp_res.status, f"inner solve failed: {sqp_res.message}"
+            break
+        it = sqp_res.iterate
+        penetration = closest.deepest_penetration(it.rotations, it.positions)
+        r = sqp_res.residuals
+        logs.append(OuterIterationLog(
+            k, float(np.mean([len(i) for i in index_sets])), sqp_res.iterations, sqp_res.status.value,
+            penetration, r.complementarity, max(r.balance_force, r.balance_torque),
+            time.perf_counter() - t_iter,
+        ))
+        if opts.verbose:
+            e = logs[-1]
+            log.info("%5d %8.2f %5d %10.2e %10.2e %10.2e %7.2fs", k, e.index_points, e.sqp_iterations,
+                     e.penetration, e.complementarity, e.balance, e.time)
+        if sqp_res.converged and penetration <= opts.penetration_tolerance:
+            status, message, success = Status.CONVERGED, "converged", True
+            break
+        if sqp_res.converged and not grew and k > 1:
+            status, message = Status.INFEASIBLE, (
+                f"stalled: whole-cloud penetration {penetration:.2e} m but the oracle found no new point")
+            break
+    return _result(problem, mpcc, it, index_sets, history, logs, closest, success, status, message,
+                   time.perf_counter() - t_start, cloud)
+
+
+def _result(problem, mpcc: InnerMPCC, it: Iterate, index_sets, history, logs, closest, success, status,
+            message, elapsed, cloud) -> StocsResult:
+    L = mpcc.layout
+    mpcc.refresh_frames(it)
+    from .sqp import residuals
+
+    res = residuals(mpcc, it, 0.0)
+    pose_array = np.array([pin.SE3ToXYZQUAT(pin.SE3(R, x)) for R, x in zip(it.rotations, it.positions)])
+    twists = np.concatenate([it.values[L.step(6)], it.values[L.step(9)]], axis=1)
+    if L.n_robot:
+        robot_local = mpcc.robot_forces(it)
+        robot_forces = np.einsum("tij,tkj->tki", it.rotations, robot_local)
+        robot_points = it.positions[:, None] + np.einsum("tij,kj->tki", it.rotations, problem.robot.points)
+    else:
+        robot_forces = robot_points = np.zeros((L.n_steps, 0, 3))
+    world = mpcc.world_points(it)
+    forces = mpcc.contact_forces(it)
+    per_step_pts = [world[L.point_step == t] for t in range(L.n_steps)]
+    per_step_f = [forces[L.point_step == t] for t in range(L.n_steps)]
+    return StocsResult(
+        success=success, status=status.value, message=message, pose_array=pose_array, twists=twists,
+        robot_points=robot_points, robot_forces=robot_forces,
+        contact_indices=[i.copy() for i in index_sets], contact_points=per_step_pts, contact_forces=per_step_f,
+        index_history=history, iterations=logs,
+        penetration=closest.deepest_penetration(it.rotations, it.positions),
+        complementarity=res.complementarity, balance_force=res.balance_force, balance_torque=res.balance_torque,
+        time=elapsed,
+    )
