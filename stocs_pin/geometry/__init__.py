@@ -10,9 +10,22 @@ from .pointcloud import (
     sample_surface,
     surface_points_with_normals,
 )
-from .sdf import HalfSpace, SignedDistanceField, as_points
+from .grid import GridBakeInfo, GridSDF, default_cache_dir
+from .query import ClosestPointQuery, ClosestPointResult, PointsBelowResult, brute_force_closest
+from .sdf import Box, Capsule, HalfSpace, SignedDistanceField, Sphere, Union, as_points
 
 __all__ = [
+    "Box",
+    "Capsule",
+    "ClosestPointQuery",
+    "ClosestPointResult",
+    "GridBakeInfo",
+    "GridSDF",
+    "PointsBelowResult",
+    "Sphere",
+    "Union",
+    "brute_force_closest",
+    "default_cache_dir",
     "HalfSpace",
     "MassProperties",
     "MeshError",

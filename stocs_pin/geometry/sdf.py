@@ -2,14 +2,41 @@
 
 Convention: ``phi(p) < 0`` inside the environment, ``> 0`` outside, and the gradient
 ``grad phi(p)`` is the outward unit normal of the nearest surface (for exact SDFs) or the
-analytic gradient of the interpolant (for grid SDFs). All points are in the world frame.
+analytic gradient of the interpolant (for grid SDFs). All points are in the world frame,
+in metres.
+
+Exact primitives (all with ``lipschitz == 1``):
+
+==============  =====================================================================
+``HalfSpace``   ``{p : n.p <= offset}``;  ``phi = n.p - offset``
+``Box``         oriented box, placement ``wMb`` (box frame -> world), half extents ``e``
+``Sphere``      ``phi = |p - c| - r``
+``Capsule``     segment ``[p0, p1]`` swept by a ball of radius ``r``
+``Union``       ``phi = min_k phi_k`` with the gradient of the arg-min part
+==============  =====================================================================
+
+On the medial axis (points with several nearest surface points: the centre of a sphere,
+the axis of a capsule, the diagonal planes inside a box) the exact SDF is not
+differentiable; there each primitive returns one of the one-sided gradients (documented
+per class), always a unit vector.
 """
 
 from __future__ import annotations
 
 import abc
+from collections.abc import Sequence
 
 import numpy as np
+
+__all__ = [
+    "Box",
+    "Capsule",
+    "HalfSpace",
+    "SignedDistanceField",
+    "Sphere",
+    "Union",
+    "as_points",
+]
 
 
 def as_points(points: np.ndarray, name: str = "points") -> np.ndarray:
@@ -20,6 +47,60 @@ def as_points(points: np.ndarray, name: str = "points") -> np.ndarray:
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise ValueError(f"{name} must have shape (n, 3), got {np.shape(points)}")
     return arr
+
+
+def _vector3(value, name: str) -> np.ndarray:
+    """A finite (3,) float64 vector, or ValueError naming ``name`` and the value."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a 3-vector of numbers, got {value!r}") from None
+    if arr.shape != (3,):
+        raise ValueError(f"{name} must have shape (3,), got shape {arr.shape} ({value!r})")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+    return arr.copy()
+
+
+def _positive(value, name: str) -> float:
+    """A finite float > 0, or ValueError naming ``name`` and the value."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a positive number, got {value!r}") from None
+    if not np.isfinite(x) or x <= 0.0:
+        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+    return x
+
+
+#: Points per chunk in the kernels below: keeps the temporaries in the L2 cache, which is
+#: 2-3x faster than one pass over 10^5+ points.
+_CHUNK = 16384
+
+
+def _chunked(kernel, p: np.ndarray, gradient: bool):
+    """Apply ``kernel(chunk) -> phi`` or ``-> (phi, grad)`` over row chunks of ``p``."""
+    if len(p) <= _CHUNK:
+        return kernel(p)
+    phi = np.empty(len(p))
+    grad = np.empty_like(p) if gradient else None
+    for s in range(0, len(p), _CHUNK):
+        out = kernel(p[s : s + _CHUNK])
+        if gradient:
+            phi[s : s + _CHUNK], grad[s : s + _CHUNK] = out
+        else:
+            phi[s : s + _CHUNK] = out
+    return (phi, grad) if gradient else phi
+
+
+def _safe_normalise(v: np.ndarray, norm: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """``v / norm`` row-wise, with ``fallback`` (broadcastable) where ``norm == 0``."""
+    out = np.empty_like(v)
+    ok = norm > 0.0
+    np.divide(v, norm[:, None], out=out, where=ok[:, None])
+    if not ok.all():
+        out[~ok] = np.broadcast_to(fallback, v.shape)[~ok]
+    return out
 
 
 class SignedDistanceField(abc.ABC):
@@ -38,12 +119,22 @@ class SignedDistanceField(abc.ABC):
 
     @property
     def lipschitz(self) -> float:
-        """An upper bound on ``|grad phi|`` (1 for exact SDFs); used for exact pruning."""
+        """An upper bound on ``|grad phi|`` (1 for exact SDFs); used for exact pruning.
+
+        Must hold everywhere in R^3 (``|phi(p) - phi(q)| <= L |p - q|``), because
+        :class:`stocs_pin.geometry.query.ClosestPointQuery` discards whole clusters of points
+        with the bound ``phi(p) >= phi(c) - L |p - c|``.
+        """
         return 1.0
 
 
 class HalfSpace(SignedDistanceField):
-    """The solid half-space ``{p : n . p <= offset}``; ``phi(p) = n . p - offset``."""
+    """The solid half-space ``{p : n . p <= offset}``; ``phi(p) = n . p - offset``.
+
+    ``normal`` is normalised on construction, so ``offset`` is the plane's signed distance
+    from the world origin along the unit normal (metres): ``HalfSpace((0, 0, 2), 0.5)`` is
+    the solid below ``z = 0.5``.
+    """
 
     def __init__(self, normal=(0.0, 0.0, 1.0), offset: float = 0.0):
         normal = np.asarray(normal, dtype=np.float64).reshape(3)
@@ -65,3 +156,210 @@ class HalfSpace(SignedDistanceField):
 
     def __repr__(self) -> str:
         return f"HalfSpace(normal={self.normal.tolist()}, offset={self.offset})"
+
+
+class Box(SignedDistanceField):
+    """A solid oriented box with exact signed distance.
+
+    Parameters
+    ----------
+    placement:
+        ``wMb``, a ``pin.SE3`` taking box-frame coordinates to world coordinates (the box
+        centre is ``wMb.translation``, its axes the columns of ``wMb.rotation``).
+    half_extents:
+        (3,) half side lengths ``e`` in metres, all > 0.
+
+    Maths, with ``q = R^T (p - t)`` the point in the box frame and ``d = |q| - e``
+    (component-wise):
+
+    - outside (``max_i d_i > 0``): ``phi = |max(d, 0)|``, ``grad = R (sign(q) max(d, 0)) / phi``
+      (the direction from the nearest box point to ``p``);
+    - inside or on the surface: ``phi = max_i d_i``, ``grad = R sign(q_k) e_k`` with
+      ``k = argmax_i d_i`` (the outward normal of the nearest face; on the medial planes where
+      faces tie the lowest axis index wins, and ``sign(0) = +1``).
+    """
+
+    def __init__(self, placement, half_extents):
+        if not (hasattr(placement, "rotation") and hasattr(placement, "translation")):
+            raise ValueError(
+                f"Box placement must be a pin.SE3 (wMb), got {type(placement).__name__}"
+            )
+        R = np.asarray(placement.rotation, dtype=np.float64).reshape(3, 3)
+        t = _vector3(np.asarray(placement.translation).reshape(-1), "Box placement.translation")
+        if not np.all(np.isfinite(R)) or not np.allclose(R.T @ R, np.eye(3), atol=1e-9):
+            raise ValueError(f"Box placement.rotation must be a rotation matrix, got {R.tolist()}")
+        if np.linalg.det(R) <= 0.0:
+            raise ValueError(f"Box placement.rotation must have det +1, got det {np.linalg.det(R)}")
+        e = _vector3(half_extents, "Box half_extents")
+        if np.any(e <= 0.0):
+            raise ValueError(f"Box half_extents must all be > 0, got {e.tolist()}")
+        self.rotation = R
+        self.translation = t
+        self.half_extents = e
+
+    def _local(self, p: np.ndarray) -> np.ndarray:
+        # Row-vector form of q = R^T (p - t).
+        return (p - self.translation) @ self.rotation
+
+    def _distance(self, p: np.ndarray) -> np.ndarray:
+        q = self._local(p)
+        ex, ey, ez = self.half_extents
+        dx = np.abs(q[:, 0]) - ex
+        dy = np.abs(q[:, 1]) - ey
+        dz = np.abs(q[:, 2]) - ez
+        ox, oy, oz = np.maximum(dx, 0.0), np.maximum(dy, 0.0), np.maximum(dz, 0.0)
+        outside = np.sqrt(ox * ox + oy * oy + oz * oz)
+        return outside + np.minimum(np.maximum(np.maximum(dx, dy), dz), 0.0)
+
+    def _evaluate(self, p: np.ndarray):
+        q = self._local(p)
+        ex, ey, ez = self.half_extents
+        qx, qy, qz = q[:, 0], q[:, 1], q[:, 2]
+        sx, sy, sz = (np.where(c >= 0.0, 1.0, -1.0) for c in (qx, qy, qz))
+        dx, dy, dz = np.abs(qx) - ex, np.abs(qy) - ey, np.abs(qz) - ez
+        ox, oy, oz = np.maximum(dx, 0.0), np.maximum(dy, 0.0), np.maximum(dz, 0.0)
+        outside = np.sqrt(ox * ox + oy * oy + oz * oz)
+        dmax = np.maximum(np.maximum(dx, dy), dz)
+        phi = outside + np.minimum(dmax, 0.0)
+        # Inside (and exactly on the surface, where ``outside == 0``): the outward normal of
+        # the nearest face (first axis on ties).
+        kx = dx == dmax
+        ky = ~kx & (dy == dmax)
+        kz = ~kx & ~ky
+        out = outside > 0.0
+        inv = 1.0 / np.where(out, outside, 1.0)
+        g = np.empty_like(q)
+        g[:, 0] = np.where(out, sx * ox * inv, np.where(kx, sx, 0.0))
+        g[:, 1] = np.where(out, sy * oy * inv, np.where(ky, sy, 0.0))
+        g[:, 2] = np.where(out, sz * oz * inv, np.where(kz, sz, 0.0))
+        return phi, g @ self.rotation.T
+
+    def distance(self, points):
+        return _chunked(self._distance, as_points(points), False)
+
+    def evaluate(self, points):
+        return _chunked(self._evaluate, as_points(points), True)
+
+    def __repr__(self) -> str:
+        return (
+            f"Box(translation={self.translation.tolist()}, "
+            f"half_extents={self.half_extents.tolist()})"
+        )
+
+
+class Sphere(SignedDistanceField):
+    """A solid ball: ``phi = |p - c| - r``, ``grad = (p - c) / |p - c|`` (+z at the centre)."""
+
+    def __init__(self, center, radius: float):
+        self.center = _vector3(center, "Sphere center")
+        self.radius = _positive(radius, "Sphere radius")
+
+    def _distance(self, p: np.ndarray) -> np.ndarray:
+        v = p - self.center
+        # One formula for distance() and evaluate(): identical phi from both.
+        return np.sqrt(np.einsum("ij,ij->i", v, v)) - self.radius
+
+    def _evaluate(self, p: np.ndarray):
+        v = p - self.center
+        r = np.sqrt(np.einsum("ij,ij->i", v, v))
+        return r - self.radius, _safe_normalise(v, r, np.array([0.0, 0.0, 1.0]))
+
+    def distance(self, points):
+        return _chunked(self._distance, as_points(points), False)
+
+    def evaluate(self, points):
+        return _chunked(self._evaluate, as_points(points), True)
+
+    def __repr__(self) -> str:
+        return f"Sphere(center={self.center.tolist()}, radius={self.radius})"
+
+
+class Capsule(SignedDistanceField):
+    """A solid capsule: the segment ``[p0, p1]`` swept by a ball of radius ``r``.
+
+    ``s = clip((p - p0).(p1 - p0) / |p1 - p0|^2, 0, 1)``, ``q = p0 + s (p1 - p0)``,
+    ``phi = |p - q| - r``, ``grad = (p - q) / |p - q|``. On the axis (``p == q``) the
+    gradient is a fixed unit vector perpendicular to the axis. ``p0 == p1`` is allowed
+    (a sphere).
+    """
+
+    def __init__(self, p0, p1, radius: float):
+        self.p0 = _vector3(p0, "Capsule p0")
+        self.p1 = _vector3(p1, "Capsule p1")
+        self.radius = _positive(radius, "Capsule radius")
+        self._axis = self.p1 - self.p0
+        self._axis_sq = float(self._axis @ self._axis)
+        # A unit vector perpendicular to the axis: the on-axis gradient fallback.
+        a = self._axis if self._axis_sq > 0 else np.array([0.0, 0.0, 1.0])
+        helper = np.eye(3)[int(np.argmin(np.abs(a)))]
+        perp = np.cross(a, helper)
+        self._perp = perp / np.linalg.norm(perp)
+
+    def _offset(self, p: np.ndarray) -> np.ndarray:
+        """``p - q`` with ``q`` the closest point of the segment, shape (n, 3)."""
+        v = p - self.p0
+        if self._axis_sq == 0.0:
+            return v
+        s = np.clip(v @ self._axis / self._axis_sq, 0.0, 1.0)
+        return v - s[:, None] * self._axis
+
+    def _distance(self, p: np.ndarray) -> np.ndarray:
+        w = self._offset(p)
+        return np.sqrt(np.einsum("ij,ij->i", w, w)) - self.radius
+
+    def _evaluate(self, p: np.ndarray):
+        w = self._offset(p)
+        r = np.sqrt(np.einsum("ij,ij->i", w, w))
+        return r - self.radius, _safe_normalise(w, r, self._perp)
+
+    def distance(self, points):
+        return _chunked(self._distance, as_points(points), False)
+
+    def evaluate(self, points):
+        return _chunked(self._evaluate, as_points(points), True)
+
+    def __repr__(self) -> str:
+        return f"Capsule(p0={self.p0.tolist()}, p1={self.p1.tolist()}, radius={self.radius})"
+
+
+class Union(SignedDistanceField):
+    """The union of solids: ``phi = min_k phi_k``, ``grad = grad phi_{argmin}``.
+
+    The minimum of signed distances is exact outside the union and wherever the nearest
+    surface belongs to one part; inside overlaps it is a lower bound of the true depth.
+    Its Lipschitz constant is the largest of the parts'. Ties go to the first part.
+    """
+
+    def __init__(self, parts: Sequence[SignedDistanceField]):
+        try:
+            parts = list(parts)
+        except TypeError:
+            raise ValueError(f"Union parts must be a sequence of SDFs, got {parts!r}") from None
+        if not parts:
+            raise ValueError("Union parts must be a non-empty sequence of SDFs, got []")
+        for i, part in enumerate(parts):
+            if not isinstance(part, SignedDistanceField):
+                raise ValueError(
+                    f"Union parts[{i}] must be a SignedDistanceField, got {type(part).__name__}"
+                )
+        self.parts = tuple(parts)
+
+    def distance(self, points):
+        p = as_points(points)
+        return np.min(np.stack([part.distance(p) for part in self.parts]), axis=0)
+
+    def evaluate(self, points):
+        p = as_points(points)
+        results = [part.evaluate(p) for part in self.parts]
+        phis = np.stack([r[0] for r in results])  # (k, n)
+        grads = np.stack([r[1] for r in results])  # (k, n, 3)
+        k = phis.argmin(axis=0)
+        rows = np.arange(len(p))
+        return phis[k, rows], grads[k, rows]
+
+    @property
+    def lipschitz(self) -> float:
+        return max(part.lipschitz for part in self.parts)
+
+    def __repr__(self) -> str:
+        return f"Union({list(self.parts)!r})"
