@@ -1,0 +1,797 @@
+"""Task files: a planning problem stated in TOML, loaded and validated into a :class:`Task`.
+
+A task file names the object (a mesh or a point cloud), the environment (a union of exact
+primitives and baked meshes), the robot's sticking contact patch, the start and goal poses,
+the time grid, the bounds and, optionally, oracle parameters. :func:`load_task` reads it,
+checks every key and value, and builds the :class:`~stocs_pin.problem.TrajectoryProblem`
+the solver consumes. Any problem is a :class:`TaskError` (a ``ValueError``) whose message
+starts with the file name and names the table and key, e.g.
+``box_push.toml: [start] quaternion_xyzw must have 4 entries, got 3``.
+
+Schema (SI units: m, kg, s, N, rad; all paths relative to the task file)
+------------------------------------------------------------------------
+::
+
+    name = "box_push"                  # required, non-empty string
+    description = "..."                # optional string
+
+    [object]                           # required
+    mesh = "../objects/box.obj"        # exactly one of mesh (OBJ/STL/OFF/DAE) ...
+    # points = "cloud.npy"             # ... or points (PLY/XYZ/TXT/NPY), object frame
+    scale = 1.0                        # optional, number or [sx, sy, sz]; default 1
+    resolution = 0.005                 # mesh only: point-cloud spacing, m; default 0.005
+    sampling = "area"                  # mesh only: "area" | "blue_noise"; default "area"
+    seed = 0                           # mesh only: sampling seed (int >= 0); default 0
+    mass = 0.1                         # required, kg, > 0
+    # com = [x, y, z]                  # optional; from the mesh (uniform density) if absent
+    # inertia = [[..], [..], [..]]     # optional, about the com, kg m^2; from the mesh if absent
+                                       # (both required for a point-cloud object)
+
+    [[environment]]                    # one table per part (>= 1); the union is the environment
+    type = "plane"                     # solid half-space {p : normal . p <= offset}
+    normal = [0, 0, 1]                 # optional, default [0, 0, 1]
+    offset = 0.0                       # optional, default 0
+
+    # type = "box":     position = [..]; half_extents = [..];  optional quaternion_xyzw | _wxyz
+    # type = "sphere":  center = [..]; radius = r
+    # type = "capsule": p0 = [..]; p1 = [..]; radius = r
+    # type = "mesh":    mesh = "file"; optional scale, position, quaternion_xyzw | _wxyz
+    #                   (mesh -> world: v_w = R (scale v) + position), resolution (grid
+    #                   spacing, default 0.005), margin (grid padding, m), bounds (2 x 3
+    #                   world box the grid is clipped to). Baked by GridSDF.from_mesh and
+    #                   cached on disk.
+
+    [robot]                            # optional (absent: unactuated object)
+    points = [[x, y, z], ...]          # object frame, m, 1..n points
+    normals = [[nx, ny, nz], ...]      # inward (the direction the robot pushes), same count
+    friction = 1.0                     # optional, >= 0, default 1
+
+    [start]                            # required; same keys for [goal]
+    position = [x, y, z]               # world position of the object frame origin
+    quaternion_xyzw = [x, y, z, w]     # exactly one of quaternion_xyzw (Pinocchio order)
+    # quaternion_wxyz = [w, x, y, z]   # ... or quaternion_wxyz (converted); unit norm (1e-6)
+
+    [settings]                         # optional; defaults shown
+    n_steps = 11; dt = 0.1; friction = 1.0; friction_edges = 6
+    sliding = true; quasi_dynamic = true
+    start_tolerance = 1e-3; goal_tolerance = 1e-3; gravity = [0, 0, -9.81]
+
+    [bounds]                           # optional; defaults as stocs_pin.problem.Bounds
+    position = [[0, 0, 0], [1, 1, 1]]  # lower, upper (TOML ``inf`` allowed); default unbounded
+    velocity = [[-1, -1, -1], [1, 1, 1]]
+    angular_velocity = 3.141592653589793
+    force = [0, 10]
+
+    [oracle]                           # optional; see TaskOracleParameters
+    d_max = 1e-2; uniqueness = 1e-3; time_smoothing = 1; spatial_disturbances = [1e-2]
+
+Unknown keys or tables are errors at every level (with a "did you mean" hint).
+
+Checks beyond types and shapes: unit quaternions, positive mass, non-negative frictions,
+matching robot point and normal counts, existing files, start and goal positions inside
+``[bounds] position``, and start and goal poses that do not penetrate the environment: the
+environment's signed distance on the object's point cloud at the pose must be at least
+``-max(tolerance, 1e-6)`` m, with ``tolerance`` the pose's ``start_tolerance`` /
+``goal_tolerance`` (the solver may move the pose by that much).
+
+Public API: :func:`load_task`, :class:`Task`, :class:`TaskOracleParameters`,
+:class:`EnvironmentPart`, :class:`TaskError`, :func:`builtin_tasks`, :func:`load_builtin`,
+:func:`clearance` and :func:`rest_placement` (used to write the built-in tasks' poses).
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from .geometry.mass import mass_properties
+from .geometry.mesh import MeshError, TriangleMesh, load_mesh
+from .geometry.pointcloud import load_point_cloud, sample_surface
+from .geometry.sdf import Box, Capsule, HalfSpace, SignedDistanceField, Sphere, Union
+from .problem import GRAVITY, Bounds, RigidObject, RobotContact, TrajectoryProblem
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+__all__ = [
+    "MODELS_DIR",
+    "TASKS_DIR",
+    "EnvironmentPart",
+    "Task",
+    "TaskError",
+    "TaskOracleParameters",
+    "builtin_tasks",
+    "clearance",
+    "load_builtin",
+    "load_task",
+    "rest_placement",
+]
+
+#: The project's model folder (meshes and task files), next to the package.
+MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
+#: Folder of the built-in task files.
+TASKS_DIR = MODELS_DIR / "tasks"
+
+#: Relative tolerance on the quaternion norm.
+QUATERNION_TOLERANCE = 1e-6
+#: Smallest penetration tolerance of the start/goal check, m (absorbs round-off).
+MIN_PENETRATION_TOLERANCE = 1e-6
+
+
+class TaskError(ValueError):
+    """A task file is missing, unreadable or invalid; the message names the file and key."""
+
+
+@dataclass(frozen=True)
+class TaskOracleParameters:
+    """Per-task parameters of the contact oracle (Alg. 2 of the paper).
+
+    Attributes:
+        d_max: maximal object-environment distance ``d*_max`` for a point to be added, m, > 0.
+        uniqueness: contact uniqueness threshold ``epsilon``: points closer than this to an
+            index point already in the set are not added again, m, > 0.
+        time_smoothing: time smoothing steps ``n_t`` (0 disables time smoothing), int >= 0.
+        spatial_disturbances: disturbance magnitudes ``N_s`` applied to each of the six pose
+            coordinates in both directions (m for translation, rad for rotation), each > 0;
+            empty disables spatial disturbance.
+    """
+
+    d_max: float = 1e-2
+    uniqueness: float = 1e-3
+    time_smoothing: int = 1
+    spatial_disturbances: tuple[float, ...] = (1e-2,)
+
+    def __post_init__(self):
+        for name in ("d_max", "uniqueness"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive length in m, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        ts = self.time_smoothing
+        if isinstance(ts, bool) or int(ts) != ts or ts < 0:
+            raise ValueError(f"time_smoothing must be an integer >= 0, got {ts!r}")
+        object.__setattr__(self, "time_smoothing", int(ts))
+        disturbances = tuple(float(v) for v in self.spatial_disturbances)
+        if not all(np.isfinite(v) and v > 0 for v in disturbances):
+            raise ValueError(f"spatial_disturbances must all be > 0, got {list(disturbances)}")
+        object.__setattr__(self, "spatial_disturbances", disturbances)
+
+
+@dataclass(frozen=True, eq=False)
+class EnvironmentPart:
+    """One ``[[environment]]`` table: its type, its signed distance and, for meshes, the mesh.
+
+    Attributes:
+        kind: ``"plane"``, ``"box"``, ``"sphere"``, ``"capsule"`` or ``"mesh"``.
+        sdf: the part's signed distance (world frame).
+        mesh: for ``"mesh"`` parts, the triangle mesh in the world frame; else None.
+    """
+
+    kind: str
+    sdf: SignedDistanceField
+    mesh: TriangleMesh | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class Task:
+    """A loaded, validated task.
+
+    Attributes:
+        name, description: from the file.
+        source: the task file (absolute path), or None for a task built in memory.
+        problem: the planning problem (environment, body, robot, poses, grid, bounds).
+        points: (n, 3) contact-candidate point cloud in the object frame, m (sampled from
+            the mesh with the file's resolution and seed, or loaded from the file).
+        mesh: the object mesh in the object frame (scaled), or None for a point-cloud object.
+        oracle: per-task oracle parameters.
+        environment_parts: the parts whose union is ``problem.environment``, in file order.
+    """
+
+    name: str
+    description: str
+    source: Path | None
+    problem: TrajectoryProblem
+    points: np.ndarray
+    mesh: TriangleMesh | None
+    oracle: TaskOracleParameters = field(default_factory=TaskOracleParameters)
+    environment_parts: tuple[EnvironmentPart, ...] = ()
+
+    @property
+    def n_points(self) -> int:
+        return int(self.points.shape[0])
+
+    def clearance(self, placement: pin.SE3) -> float:
+        """Smallest signed distance of the object's cloud at ``placement`` (oMb), m."""
+        return clearance(self.problem.environment, self.points, placement)
+
+    def __repr__(self) -> str:
+        return (
+            f"Task({self.name!r}, {self.n_points} points, {len(self.environment_parts)} "
+            f"environment parts, source={str(self.source) if self.source else None!r})"
+        )
+
+
+# =========================================================================== geometry helpers
+def clearance(environment: SignedDistanceField, points: np.ndarray, placement: pin.SE3) -> float:
+    """``min_i phi(oMb p_i)``: the object's smallest signed distance at ``placement``, m."""
+    world = np.asarray(points) @ placement.rotation.T + placement.translation
+    return float(np.min(environment.distance(world)))
+
+
+def rest_placement(
+    environment: SignedDistanceField,
+    points: np.ndarray,
+    placement: pin.SE3,
+    *,
+    tolerance: float = 1e-9,
+    max_iterations: int = 100,
+) -> pin.SE3:
+    """Move ``placement`` vertically until the cloud's lowest point touches (min phi = 0).
+
+    Fixed-point iteration ``z <- z - min phi(z)``: exact in one step on a horizontal plane
+    or box top, and convergent wherever the support is horizontal under the touching point.
+    Raises ``ValueError`` if it does not converge to ``|min phi| <= tolerance``.
+    """
+    out = pin.SE3(placement)
+    for _ in range(max_iterations):
+        gap = clearance(environment, points, out)
+        if abs(gap) <= tolerance:
+            return out
+        out.translation = out.translation - np.array([0.0, 0.0, gap])
+    raise ValueError(f"rest_placement did not converge (last min phi {gap:.3e} m)")
+
+
+# =========================================================================== validation helpers
+_MISSING = object()
+
+
+class _Reader:
+    """Typed access to one TOML table, with error messages naming file, table and key."""
+
+    def __init__(self, label: str, where: str, table: Any, allowed: set[str] | None = None):
+        self.label = label
+        self.where = where
+        if not isinstance(table, dict):
+            self.fail(f"{where} must be a table, got {_type_name(table)}")
+        self.table = table
+        if allowed is not None:
+            self.check_keys(allowed)
+
+    # ------------------------------------------------------------------ errors
+    def fail(self, message: str):
+        raise TaskError(f"{self.label}: {message}")
+
+    def key_error(self, key: str, message: str):
+        self.fail(f"{self.where} {key} {message}")
+
+    def check_keys(self, allowed: set[str]) -> None:
+        for key in self.table:
+            if key not in allowed:
+                hint = difflib.get_close_matches(key, sorted(allowed), n=1)
+                extra = f" (did you mean '{hint[0]}'?)" if hint else ""
+                self.fail(
+                    f"{self.where} unknown key '{key}'{extra}; allowed: {', '.join(sorted(allowed))}"
+                )
+
+    def has(self, key: str) -> bool:
+        return key in self.table
+
+    def _get(self, key: str, default):
+        if key in self.table:
+            return self.table[key]
+        if default is _MISSING:
+            self.key_error(key, "is required")
+        return default
+
+    # ------------------------------------------------------------------ scalars
+    def string(self, key: str, default=_MISSING, *, nonempty: bool = False) -> str:
+        value = self._get(key, default)
+        if not isinstance(value, str):
+            self.key_error(key, f"must be a string, got {_type_name(value)}")
+        if nonempty and not value.strip():
+            self.key_error(key, "must be a non-empty string")
+        return value
+
+    def boolean(self, key: str, default=_MISSING) -> bool:
+        value = self._get(key, default)
+        if not isinstance(value, bool):
+            self.key_error(key, f"must be true or false, got {_type_name(value)}")
+        return value
+
+    def integer(self, key: str, default=_MISSING, *, minimum: int | None = None) -> int:
+        value = self._get(key, default)
+        if isinstance(value, bool) or not isinstance(value, int):
+            self.key_error(key, f"must be an integer, got {_type_name(value)}")
+        if minimum is not None and value < minimum:
+            self.key_error(key, f"must be >= {minimum}, got {value}")
+        return int(value)
+
+    def number(
+        self,
+        key: str,
+        default=_MISSING,
+        *,
+        positive: bool = False,
+        nonnegative: bool = False,
+        unit: str = "",
+    ) -> float:
+        value = self._get(key, default)
+        if not _is_number(value):
+            self.key_error(key, f"must be a number, got {_type_name(value)}")
+        value = float(value)
+        unit = f" {unit}" if unit else ""
+        if not math.isfinite(value):
+            self.key_error(key, f"must be finite, got {value}")
+        if positive and not value > 0:
+            self.key_error(key, f"must be > 0{unit}, got {value}")
+        if nonnegative and not value >= 0:
+            self.key_error(key, f"must be >= 0{unit}, got {value}")
+        return value
+
+    # ------------------------------------------------------------------ arrays
+    def array(self, key: str, shape: tuple, default=_MISSING, *, allow_inf: bool = False):
+        """A float array of ``shape`` (``-1`` for a free dimension, at least one row)."""
+        value = self._get(key, default)
+        if value is default and not (key in self.table):
+            return value
+        actual = _array_shape(value)
+        if actual is None:
+            self.key_error(key, f"must be {_shape_phrase(shape)}, got {_describe(value)}")
+        if len(shape) == 1 and len(actual) == 1 and shape[0] != -1 and actual[0] != shape[0]:
+            self.key_error(key, f"must have {shape[0]} entries, got {actual[0]}")
+        if len(actual) != len(shape) or any(s not in (-1, a) for s, a in zip(shape, actual)):
+            self.key_error(key, f"must be {_shape_phrase(shape)}, got shape {actual}")
+        if any(a == 0 for a in actual):
+            self.key_error(key, "must not be empty")
+        arr = np.asarray(value, dtype=np.float64)
+        if np.any(np.isnan(arr)) or (not allow_inf and not np.all(np.isfinite(arr))):
+            self.key_error(key, f"must be finite, got {arr.tolist()}")
+        return arr
+
+    def number_list(self, key: str, default=_MISSING) -> list[float]:
+        """A (possibly empty) list of finite numbers."""
+        value = self._get(key, default)
+        if not isinstance(value, list) or not all(_is_number(v) for v in value):
+            self.key_error(key, f"must be a list of numbers, got {_describe(value)}")
+        out = [float(v) for v in value]
+        if not all(math.isfinite(v) for v in out):
+            self.key_error(key, f"must be finite, got {out}")
+        return out
+
+    def path(self, key: str, base: Path) -> Path:
+        """A file path relative to the task file; must exist."""
+        text = self.string(key, nonempty=True)
+        path = (base / Path(text).expanduser()).resolve()
+        if not path.is_file():
+            self.key_error(key, f"file '{text}' not found (looked for '{path}')")
+        return path
+
+    def quaternion(self, required: bool) -> np.ndarray | None:
+        """Unit quaternion (x, y, z, w) from exactly one of quaternion_xyzw / quaternion_wxyz."""
+        given = [k for k in ("quaternion_xyzw", "quaternion_wxyz") if k in self.table]
+        if len(given) == 2:
+            self.fail(
+                f"{self.where} gives both quaternion_xyzw and quaternion_wxyz; give exactly one"
+            )
+        if not given:
+            if required:
+                self.fail(
+                    f"{self.where} needs an orientation: quaternion_xyzw = [x, y, z, w] "
+                    f"(Pinocchio order) or quaternion_wxyz = [w, x, y, z]"
+                )
+            return None
+        key = given[0]
+        q = self.array(key, (4,))
+        norm = float(np.linalg.norm(q))
+        if not abs(norm - 1.0) <= QUATERNION_TOLERANCE:
+            self.key_error(
+                key,
+                f"must be a unit quaternion (norm 1 within {QUATERNION_TOLERANCE:g}), "
+                f"got norm {norm:.9g}",
+            )
+        q = q / norm
+        return q if key == "quaternion_xyzw" else np.array([q[1], q[2], q[3], q[0]])
+
+    def placement(self, required_orientation: bool = True) -> pin.SE3:
+        position = self.array("position", (3,))
+        quat = self.quaternion(required_orientation)
+        if quat is None:
+            quat = np.array([0.0, 0.0, 0.0, 1.0])
+        return pin.XYZQUATToSE3(np.concatenate([position, quat]))
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _type_name(value) -> str:
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, dict):
+        return "a table"
+    if isinstance(value, list):
+        return "an array"
+    kind = type(value).__name__
+    article = "an" if kind[0] in "aeiou" else "a"
+    return f"{article} {kind} ({value!r})"
+
+
+def _describe(value) -> str:
+    if isinstance(value, list):
+        return f"{value!r}"
+    return _type_name(value)
+
+
+def _array_shape(value) -> tuple[int, ...] | None:
+    """Shape of a rectangular nested list of numbers (a bare number is not an array)."""
+    if not isinstance(value, list):
+        return None
+    if all(_is_number(v) for v in value):
+        return (len(value),)
+    if not all(isinstance(v, list) for v in value):
+        return None
+    inner = [_array_shape(v) for v in value]
+    if any(s is None for s in inner) or len(set(inner)) != 1:
+        return None
+    return (len(value),) + inner[0]
+
+
+def _shape_phrase(shape: tuple) -> str:
+    if len(shape) == 1:
+        return f"a list of {shape[0]} numbers" if shape[0] != -1 else "a list of numbers"
+    rows = "n >= 1" if shape[0] == -1 else str(shape[0])
+    return f"a list of {rows} lists of {shape[1]} numbers"
+
+
+# =========================================================================== sections
+_TOP_KEYS = {"name", "description", "object", "environment", "robot", "start", "goal",
+             "settings", "bounds", "oracle"}  # fmt: skip
+_OBJECT_KEYS = {"mesh", "points", "scale", "resolution", "sampling", "seed", "mass", "com",
+                "inertia"}  # fmt: skip
+_ENV_KEYS = {
+    "plane": {"type", "normal", "offset"},
+    "box": {"type", "position", "half_extents", "quaternion_xyzw", "quaternion_wxyz"},
+    "sphere": {"type", "center", "radius"},
+    "capsule": {"type", "p0", "p1", "radius"},
+    "mesh": {"type", "mesh", "scale", "position", "quaternion_xyzw", "quaternion_wxyz",
+             "resolution", "margin", "bounds"},
+}  # fmt: skip
+_ROBOT_KEYS = {"points", "normals", "friction"}
+_POSE_KEYS = {"position", "quaternion_xyzw", "quaternion_wxyz"}
+_SETTINGS_KEYS = {"n_steps", "dt", "friction", "friction_edges", "sliding", "quasi_dynamic",
+                  "start_tolerance", "goal_tolerance", "gravity"}  # fmt: skip
+_BOUNDS_KEYS = {"position", "velocity", "angular_velocity", "force"}
+_ORACLE_KEYS = {"d_max", "uniqueness", "time_smoothing", "spatial_disturbances"}
+
+
+def _scale(reader: _Reader) -> float | np.ndarray:
+    if not reader.has("scale"):
+        return 1.0
+    value = reader.table["scale"]
+    if _is_number(value):
+        s = np.full(3, reader.number("scale"))
+    else:
+        s = reader.array("scale", (3,))
+    if np.any(s <= 0):
+        reader.key_error("scale", f"must be > 0, got {reader.table['scale']!r}")
+    return float(s[0]) if np.all(s == s[0]) else s
+
+
+def _read_object(reader: _Reader, base: Path):
+    """(RigidObject, points (n, 3), mesh or None)."""
+    has_mesh, has_points = reader.has("mesh"), reader.has("points")
+    if has_mesh == has_points:
+        reader.fail(f"{reader.where} needs exactly one of mesh = '...' or points = '...'")
+    scale = _scale(reader)
+    mass = reader.number("mass", positive=True, unit="kg")
+    com = reader.array("com", (3,), None)
+    inertia = reader.array("inertia", (3, 3), None)
+    if inertia is not None:
+        if not np.allclose(
+            inertia, inertia.T, rtol=0, atol=1e-12 * max(1.0, np.abs(inertia).max())
+        ):
+            reader.key_error("inertia", "must be symmetric")
+        eig = np.linalg.eigvalsh(inertia)
+        if eig.min() <= 0:
+            reader.key_error("inertia", f"must be positive definite, eigenvalues {eig.tolist()}")
+
+    mesh = None
+    if has_mesh:
+        path = reader.path("mesh", base)
+        resolution = reader.number("resolution", 0.005, positive=True, unit="m")
+        sampling = reader.string("sampling", "area")
+        if sampling not in ("area", "blue_noise"):
+            reader.key_error("sampling", f"must be 'area' or 'blue_noise', got {sampling!r}")
+        seed = reader.integer("seed", 0, minimum=0)
+        try:
+            mesh = load_mesh(path, scale=scale)
+        except MeshError as exc:
+            reader.key_error("mesh", f"cannot be loaded: {exc}")
+        points = sample_surface(mesh, resolution, seed=seed, method=sampling)
+        if com is None or inertia is None:
+            try:
+                props = mass_properties(mesh, mass=mass)
+            except MeshError as exc:
+                reader.key_error(
+                    "mesh", f"gives no mass properties ({exc}); state com and inertia instead"
+                )
+            com = props.com if com is None else com
+            inertia = props.inertia if inertia is None else inertia
+        extents = mesh.extents
+    else:
+        for key in ("resolution", "sampling", "seed"):
+            if reader.has(key):
+                reader.key_error(key, "applies only to a mesh object (points are used as given)")
+        path = reader.path("points", base)
+        try:
+            points = load_point_cloud(path)
+        except MeshError as exc:
+            reader.key_error("points", f"cannot be loaded: {exc}")
+        points = points * scale
+        if com is None or inertia is None:
+            reader.fail(f"{reader.where} com and inertia are required for a point-cloud object")
+        extents = points.max(axis=0) - points.min(axis=0)
+    size = float(np.linalg.norm(extents))
+    body = RigidObject(mass=mass, com=np.array(com), inertia=np.array(inertia), size=size)
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    points.setflags(write=False)
+    return body, points, mesh
+
+
+def _read_environment(label: str, value, base: Path, cache_dir) -> tuple[EnvironmentPart, ...]:
+    if not isinstance(value, list) or not value:
+        raise TaskError(
+            f"{label}: [[environment]] must be one or more tables "
+            f"([[environment]] headers), got {_describe(value)}"
+        )
+    parts = []
+    for index, table in enumerate(value, start=1):
+        where = f"[[environment]] #{index}"
+        reader = _Reader(label, where, table)
+        kind = reader.string("type")
+        if kind not in _ENV_KEYS:
+            reader.key_error("type", f"must be one of {', '.join(sorted(_ENV_KEYS))}, got {kind!r}")
+        reader.where = f"[[environment]] #{index} ({kind})"
+        reader.check_keys(_ENV_KEYS[kind])
+        parts.append(_environment_part(reader, kind, base, cache_dir))
+    return tuple(parts)
+
+
+def _environment_part(reader: _Reader, kind: str, base: Path, cache_dir) -> EnvironmentPart:
+    if kind == "plane":
+        normal = reader.array("normal", (3,), np.array([0.0, 0.0, 1.0]))
+        if np.linalg.norm(normal) < 1e-12:
+            reader.key_error("normal", "must be non-zero")
+        offset = reader.number("offset", 0.0)
+        return EnvironmentPart(kind, HalfSpace(normal, offset))
+    if kind == "box":
+        half = reader.array("half_extents", (3,))
+        if np.any(half <= 0):
+            reader.key_error("half_extents", f"must all be > 0, got {half.tolist()}")
+        return EnvironmentPart(kind, Box(reader.placement(required_orientation=False), half))
+    if kind == "sphere":
+        center = reader.array("center", (3,))
+        return EnvironmentPart(
+            kind, Sphere(center, reader.number("radius", positive=True, unit="m"))
+        )
+    if kind == "capsule":
+        p0, p1 = reader.array("p0", (3,)), reader.array("p1", (3,))
+        return EnvironmentPart(
+            kind, Capsule(p0, p1, reader.number("radius", positive=True, unit="m"))
+        )
+    # mesh
+    from .geometry.grid import GridSDF
+
+    path = reader.path("mesh", base)
+    scale = _scale(reader)
+    placement = pin.SE3.Identity()
+    if reader.has("position") or reader.has("quaternion_xyzw") or reader.has("quaternion_wxyz"):
+        if not reader.has("position"):
+            reader.key_error("position", "is required with a quaternion")
+        placement = reader.placement(required_orientation=False)
+    resolution = reader.number("resolution", 0.005, positive=True, unit="m")
+    margin = (
+        reader.number("margin", None, nonnegative=True, unit="m") if reader.has("margin") else None
+    )
+    clip = reader.array("bounds", (2, 3), None)
+    if clip is not None and np.any(clip[1] <= clip[0]):
+        reader.key_error("bounds", f"must have lower < upper, got {clip.tolist()}")
+    try:
+        mesh = load_mesh(path, scale=scale).transformed(placement)
+    except MeshError as exc:
+        reader.key_error("mesh", f"cannot be loaded: {exc}")
+    try:
+        sdf = GridSDF.from_mesh(mesh, resolution, margin=margin, bounds=clip, cache_dir=cache_dir)
+    except ValueError as exc:
+        reader.key_error("mesh", f"cannot be baked to a grid SDF: {exc}")
+    return EnvironmentPart(kind, sdf, mesh)
+
+
+def _read_robot(reader: _Reader) -> RobotContact:
+    points = reader.array("points", (-1, 3))
+    normals = reader.array("normals", (-1, 3))
+    if len(points) != len(normals):
+        reader.fail(
+            f"{reader.where} points and normals must have the same count, got "
+            f"{len(points)} points and {len(normals)} normals"
+        )
+    norms = np.linalg.norm(normals, axis=1)
+    if np.any(norms < 1e-9):
+        reader.key_error("normals", f"must be non-zero vectors (row {int(np.argmin(norms)) + 1})")
+    friction = reader.number("friction", 1.0, nonnegative=True)
+    return RobotContact(points=points, normals=normals, friction=friction)
+
+
+def _read_bounds(reader: _Reader) -> Bounds:
+    default = Bounds()
+    kwargs = {}
+    for key in ("position", "velocity"):
+        arr = reader.array(key, (2, 3), None, allow_inf=True)
+        if arr is not None:
+            if np.any(arr[0] > arr[1]):
+                reader.key_error(key, f"must have lower <= upper, got {arr.tolist()}")
+            kwargs[key] = arr
+    kwargs["angular_velocity"] = reader.number(
+        "angular_velocity", default.angular_velocity, positive=True, unit="rad/s"
+    )
+    force = reader.array("force", (2,), None)
+    if force is not None:
+        if not (0.0 <= force[0] < force[1]):
+            reader.key_error("force", f"must satisfy 0 <= lower < upper (N), got {force.tolist()}")
+        kwargs["force"] = (float(force[0]), float(force[1]))
+    return Bounds(**kwargs)
+
+
+def _read_oracle(reader: _Reader) -> TaskOracleParameters:
+    default = TaskOracleParameters()
+    disturbances = reader.number_list("spatial_disturbances", list(default.spatial_disturbances))
+    if any(v <= 0 for v in disturbances):
+        reader.key_error("spatial_disturbances", f"must all be > 0, got {disturbances}")
+    return TaskOracleParameters(
+        d_max=reader.number("d_max", default.d_max, positive=True, unit="m"),
+        uniqueness=reader.number("uniqueness", default.uniqueness, positive=True, unit="m"),
+        time_smoothing=reader.integer("time_smoothing", default.time_smoothing, minimum=0),
+        spatial_disturbances=tuple(disturbances),
+    )
+
+
+def _check_pose(label, name, placement, bounds, environment, points, tolerance):
+    lo, hi = bounds.position
+    p = placement.translation
+    if np.any(p < lo) or np.any(p > hi):
+        raise TaskError(
+            f"{label}: [{name}] position {p.tolist()} lies outside [bounds] position "
+            f"{bounds.position.tolist()}"
+        )
+    world = points @ placement.rotation.T + p
+    phi = environment.distance(world)
+    worst = int(np.argmin(phi))
+    allowed = max(tolerance, MIN_PENETRATION_TOLERANCE)
+    if phi[worst] < -allowed:
+        raise TaskError(
+            f"{label}: [{name}] pose penetrates the environment by {-phi[worst] * 1e3:.3f} mm "
+            f"(min phi {phi[worst]:.6g} m at object point {points[worst].round(6).tolist()}; "
+            f"allowed {allowed * 1e3:.3g} mm = {name}_tolerance)"
+        )
+
+
+# =========================================================================== loading
+def load_task(path: str | os.PathLike, *, cache_dir: str | os.PathLike | None = None) -> Task:
+    """Load and validate a task file (TOML; schema in the module docstring).
+
+    Parameters:
+        path: the task file. Paths inside it are relative to its folder.
+        cache_dir: disk cache for baked mesh environments (default: GridSDF's default,
+            ``$STOCS_PIN_CACHE`` or ``~/.cache/stocs_pin``).
+
+    Raises:
+        TaskError: the file is missing or not TOML, or any key or value is invalid; the
+            message starts with the file name and names the table and key.
+    """
+    path = Path(path).expanduser().resolve()
+    label = path.name
+    if not path.is_file():
+        raise TaskError(f"{label}: task file '{path}' does not exist or is not a file")
+    try:
+        with path.open("rb") as stream:
+            data = tomllib.load(stream)
+    except tomllib.TOMLDecodeError as exc:
+        raise TaskError(f"{label}: invalid TOML ({exc})") from None
+    except OSError as exc:
+        raise TaskError(f"{label}: cannot be read ({exc})") from None
+    base = path.parent
+
+    top = _Reader(label, "top level:", data, _TOP_KEYS)
+    name = top.string("name", nonempty=True)
+    description = top.string("description", "")
+    for table in ("object", "start", "goal"):
+        if table not in data:
+            top.fail(f"missing required table [{table}]")
+    if "environment" not in data:
+        top.fail("missing required [[environment]] table (one per environment part)")
+
+    def section(key: str, allowed: set[str]) -> _Reader:
+        return _Reader(label, f"[{key}]", data.get(key, {}), allowed)
+
+    settings = section("settings", _SETTINGS_KEYS)
+    n_steps = settings.integer("n_steps", 11, minimum=2)
+    dt = settings.number("dt", 0.1, positive=True, unit="s")
+    friction = settings.number("friction", 1.0, nonnegative=True)
+    friction_edges = settings.integer("friction_edges", 6, minimum=4)
+    if friction_edges % 2:
+        settings.key_error("friction_edges", f"must be even, got {friction_edges}")
+    sliding = settings.boolean("sliding", True)
+    quasi_dynamic = settings.boolean("quasi_dynamic", True)
+    start_tolerance = settings.number("start_tolerance", 1e-3, nonnegative=True, unit="m")
+    goal_tolerance = settings.number("goal_tolerance", 1e-3, nonnegative=True, unit="m")
+    gravity = settings.array("gravity", (3,), GRAVITY.copy())
+
+    bounds = _read_bounds(section("bounds", _BOUNDS_KEYS))
+    oracle = _read_oracle(section("oracle", _ORACLE_KEYS))
+    start = section("start", _POSE_KEYS).placement()
+    goal = section("goal", _POSE_KEYS).placement()
+    robot = _read_robot(section("robot", _ROBOT_KEYS)) if "robot" in data else None
+    body, points, mesh = _read_object(section("object", _OBJECT_KEYS), base)
+    parts = _read_environment(label, data["environment"], base, cache_dir)
+    environment = parts[0].sdf if len(parts) == 1 else Union([p.sdf for p in parts])
+
+    _check_pose(label, "start", start, bounds, environment, points, start_tolerance)
+    _check_pose(label, "goal", goal, bounds, environment, points, goal_tolerance)
+
+    try:
+        problem = TrajectoryProblem(
+            environment=environment,
+            body=body,
+            robot=robot,
+            start=start,
+            goal=goal,
+            start_tolerance=start_tolerance,
+            goal_tolerance=goal_tolerance,
+            n_steps=n_steps,
+            dt=dt,
+            friction=friction,
+            friction_edges=friction_edges,
+            sliding=sliding,
+            quasi_dynamic=quasi_dynamic,
+            bounds=bounds,
+            gravity=gravity,
+        )
+    except (TypeError, ValueError) as exc:  # pragma: no cover - the checks above come first
+        raise TaskError(f"{label}: {exc}") from None
+    return Task(
+        name=name,
+        description=description,
+        source=path,
+        problem=problem,
+        points=points,
+        mesh=mesh,
+        oracle=oracle,
+        environment_parts=parts,
+    )
+
+
+def builtin_tasks() -> dict[str, Path]:
+    """The built-in task files ``models/tasks/*.toml``, by file stem, sorted by name."""
+    return {p.stem: p for p in sorted(TASKS_DIR.glob("*.toml"))}
+
+
+def load_builtin(name: str, **kwargs) -> Task:
+    """Load the built-in task ``name`` (a key of :func:`builtin_tasks`)."""
+    tasks = builtin_tasks()
+    if name not in tasks:
+        hint = difflib.get_close_matches(name, list(tasks), n=1)
+        extra = f" (did you mean '{hint[0]}'?)" if hint else ""
+        raise TaskError(
+            f"unknown built-in task {name!r}{extra}; available: {', '.join(tasks) or 'none'}"
+        )
+    return load_task(tasks[name], **kwargs)

@@ -1,0 +1,335 @@
+"""Task files: the built-in tasks load and rest on their environments; bad files are refused
+with a message naming the file and the key."""
+
+from __future__ import annotations
+
+import copy
+import re
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from stocs_pin.geometry.sdf import Box, HalfSpace, Union
+from stocs_pin.problem import TrajectoryProblem
+from stocs_pin.tasks import (
+    MODELS_DIR,
+    Task,
+    TaskError,
+    TaskOracleParameters,
+    builtin_tasks,
+    clearance,
+    load_builtin,
+    load_task,
+    rest_placement,
+)
+
+BUILTIN = ["blob_pivot", "box_pivot", "box_push", "box_step", "ltool_rotate", "sphere_roll"]
+OBJECTS = MODELS_DIR / "objects"
+
+
+# --------------------------------------------------------------------------- helpers
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(float(value)) if isinstance(value, float) else repr(value)
+
+
+def dump_toml(data: dict) -> str:
+    """A tiny TOML writer for the subset task files use (tables, arrays of tables)."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)
+             and not (isinstance(v, list) and v and isinstance(v[0], dict))]  # fmt: skip
+    for key, value in data.items():
+        if isinstance(value, dict):
+            lines.append(f"\n[{key}]")
+            lines += [f"{k} = {_toml_value(v)}" for k, v in value.items()]
+        elif isinstance(value, list) and value and isinstance(value[0], dict):
+            for table in value:
+                lines.append(f"\n[[{key}]]")
+                lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+    return "\n".join(lines) + "\n"
+
+
+def base_task() -> dict:
+    """A small valid task (the box push) with absolute paths, as a plain dict."""
+    return {
+        "name": "tiny",
+        "description": "test task",
+        "object": {"mesh": str(OBJECTS / "box.obj"), "resolution": 0.01, "mass": 0.1},
+        "environment": [{"type": "plane", "normal": [0.0, 0.0, 1.0], "offset": 0.0}],
+        "robot": {
+            "points": [[-0.025, 0.0, 0.0], [-0.025, 0.01, 0.0]],
+            "normals": [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]],
+            "friction": 1.0,
+        },
+        "start": {"position": [0.5, 0.5, 0.025], "quaternion_xyzw": [0.0, 0.0, 0.0, 1.0]},
+        "goal": {"position": [0.6, 0.5, 0.025], "quaternion_xyzw": [0.0, 0.0, 0.0, 1.0]},
+        "settings": {"n_steps": 5, "dt": 0.1, "start_tolerance": 1e-3, "goal_tolerance": 1e-3},
+        "bounds": {"position": [[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], "force": [0.0, 10.0]},
+        "oracle": {"d_max": 0.02},
+    }
+
+
+def write(tmp_path, data: dict, name: str = "bad.toml"):
+    path = tmp_path / name
+    path.write_text(dump_toml(data))
+    return path
+
+
+@pytest.fixture(scope="module")
+def tasks() -> dict[str, Task]:
+    return {name: load_builtin(name) for name in BUILTIN}
+
+
+# --------------------------------------------------------------------------- built-in tasks
+def test_builtin_list():
+    listed = builtin_tasks()
+    assert sorted(listed) == BUILTIN
+    assert all(p.is_file() and p.suffix == ".toml" for p in listed.values())
+
+
+@pytest.mark.parametrize("name", BUILTIN)
+def test_builtin_loads_and_rests_on_environment(tasks, name):
+    task = tasks[name]
+    problem = task.problem
+    assert isinstance(problem, TrajectoryProblem) and task.name == name
+    assert task.source == builtin_tasks()[name].resolve()
+    # The common physical settings of the built-in tasks.
+    assert (problem.n_steps, problem.dt, problem.friction) == (11, 0.1, 1.0)
+    assert problem.quasi_dynamic and problem.sliding
+    assert problem.robot is not None and problem.robot.friction == 1.0
+    assert 1 <= problem.robot.n_points <= 5
+    assert problem.bounds.force == (0.0, 10.0)
+    assert problem.body.mass == 0.1
+    assert isinstance(task.oracle, TaskOracleParameters)
+    # Cloud in the object frame, on the mesh; size is the bounding-box diagonal.
+    assert task.points.ndim == 2 and task.points.shape[1] == 3
+    lo, hi = task.mesh.bounds
+    assert np.all(task.points >= lo - 1e-9) and np.all(task.points <= hi + 1e-9)
+    assert problem.body.size == pytest.approx(np.linalg.norm(hi - lo))
+    # Start and goal rest on the environment: the lowest cloud point touches.
+    for placement in (problem.start, problem.goal):
+        assert abs(task.clearance(placement)) <= 1e-4
+    tolerance = 1e-3 if name == "box_push" else 1e-2
+    assert problem.start_tolerance == problem.goal_tolerance == tolerance
+
+
+def test_blob_cloud_is_dense(tasks):
+    assert 60_000 <= tasks["blob_pivot"].n_points <= 80_000
+
+
+def test_box_pivot_goal_is_rotation_about_bottom_edge(tasks):
+    problem = tasks["box_pivot"].problem
+    edge = np.array([[0.025, y, -0.025] for y in (-0.025, 0.0, 0.025)])  # +x bottom edge
+    start_w = edge @ problem.start.rotation.T + problem.start.translation
+    goal_w = edge @ problem.goal.rotation.T + problem.goal.translation
+    np.testing.assert_allclose(goal_w, start_w, atol=1e-12)  # the edge does not move
+    relative = problem.start.actInv(problem.goal)  # start-frame rotation of 90 deg about y
+    np.testing.assert_allclose(pin.log3(relative.rotation), [0.0, np.pi / 2, 0.0], atol=1e-12)
+
+
+def test_sphere_rolls_without_slipping(tasks):
+    problem = tasks["sphere_roll"].problem
+    angle = np.linalg.norm(pin.log3(problem.start.rotation.T @ problem.goal.rotation))
+    distance = np.linalg.norm((problem.goal.translation - problem.start.translation)[:2])
+    assert angle == pytest.approx(np.pi / 2)
+    assert distance == pytest.approx(0.05 * angle, rel=1e-9)
+
+
+def test_box_step_uses_exact_primitives(tasks):
+    task = tasks["box_step"]
+    assert [p.kind for p in task.environment_parts] == ["plane", "box"]
+    assert isinstance(task.problem.environment, Union)
+    goal = task.problem.goal.translation
+    assert goal[2] - task.problem.start.translation[2] == pytest.approx(0.005)
+
+
+def test_rest_placement_and_clearance():
+    plane = HalfSpace((0, 0, 1), 0.2)
+    points = np.array([[0.0, 0.0, -0.05], [0.0, 0.0, 0.05]])
+    rest = rest_placement(plane, points, pin.SE3(np.eye(3), np.array([0.1, 0.2, 1.0])))
+    np.testing.assert_allclose(rest.translation, [0.1, 0.2, 0.25])
+    assert clearance(plane, points, rest) == pytest.approx(0.0, abs=1e-12)
+
+
+# --------------------------------------------------------------------------- valid variants
+def test_quaternion_wxyz_is_converted(tmp_path):
+    angle = 0.7
+    c, s = np.cos(angle / 2), np.sin(angle / 2)
+    a, b = base_task(), base_task()
+    a["goal"]["quaternion_xyzw"] = [0.0, 0.0, s, c]
+    del b["goal"]["quaternion_xyzw"]
+    b["goal"]["quaternion_wxyz"] = [c, 0.0, 0.0, s]
+    goal_a = load_task(write(tmp_path, a, "a.toml")).problem.goal
+    goal_b = load_task(write(tmp_path, b, "b.toml")).problem.goal
+    expected = pin.exp3(np.array([0.0, 0.0, angle]))
+    np.testing.assert_allclose(goal_a.rotation, expected, atol=1e-12)
+    np.testing.assert_allclose(goal_b.rotation, expected, atol=1e-12)
+
+
+def test_defaults_relative_paths_and_explicit_inertia(tmp_path):
+    data = base_task()
+    data["object"] = {"mesh": "../objects/box.obj", "resolution": 0.01, "mass": 0.2,
+                      "com": [0.0, 0.0, 0.001], "inertia": np.diag([1e-4, 2e-4, 3e-4]).tolist()}  # fmt: skip
+    del data["settings"], data["bounds"], data["oracle"], data["robot"]
+    folder = tmp_path / "tasks"
+    folder.mkdir()
+    (tmp_path / "objects").mkdir()
+    (tmp_path / "objects" / "box.obj").write_bytes((OBJECTS / "box.obj").read_bytes())
+    task = load_task(write(folder, data, "rel.toml"))
+    p = task.problem
+    assert p.robot is None and p.n_steps == 11 and p.friction_edges == 6
+    np.testing.assert_allclose(p.body.com, [0.0, 0.0, 0.001])
+    np.testing.assert_allclose(p.body.inertia, np.diag([1e-4, 2e-4, 3e-4]))
+    assert task.oracle == TaskOracleParameters()
+    assert task.n_points == round(0.015 / 0.01**2)
+
+
+def test_point_cloud_object(tmp_path):
+    rng = np.random.default_rng(0)
+    cloud = rng.uniform(-0.02, 0.02, (200, 3))
+    cloud[:, 2] = np.abs(cloud[:, 2])
+    np.save(tmp_path / "cloud.npy", cloud)
+    data = base_task()
+    data["object"] = {"points": "cloud.npy", "mass": 0.1, "com": [0.0, 0.0, 0.01],
+                      "inertia": np.diag([1e-5] * 3).tolist()}  # fmt: skip
+    z = -cloud[:, 2].min()  # just below 0: widen the position bounds
+    data["bounds"]["position"] = [[0.0, 0.0, -1.0], [1.0, 1.0, 1.0]]
+    data["start"]["position"] = [0.5, 0.5, z]
+    data["goal"]["position"] = [0.6, 0.5, z]
+    task = load_task(write(tmp_path, data, "cloud.toml"))
+    assert task.mesh is None
+    np.testing.assert_array_equal(task.points, cloud)
+    assert task.problem.body.size == pytest.approx(np.linalg.norm(np.ptp(cloud, axis=0)))
+
+
+def test_box_environment_with_orientation(tmp_path):
+    data = base_task()
+    data["environment"] = [{"type": "box", "position": [0.5, 0.5, -0.5],
+                            "half_extents": [1.0, 1.0, 0.5], "quaternion_wxyz": [1.0, 0, 0, 0]}]  # fmt: skip
+    task = load_task(write(tmp_path, data, "boxenv.toml"))
+    assert isinstance(task.problem.environment, Box)
+    assert abs(task.clearance(task.problem.start)) < 1e-12
+
+
+def test_mesh_environment(tmp_path):
+    """A baked mesh environment: step.obj, clipped near the start, coarse grid."""
+    data = base_task()
+    data["environment"] = [{"type": "mesh", "mesh": str(MODELS_DIR / "environments" / "step.obj"),
+                            "resolution": 0.01, "bounds": [[0.3, 0.3, -0.05], [0.7, 0.7, 0.08]]}]  # fmt: skip
+    data["start"]["position"] = [0.4, 0.5, 0.025]  # floor, 7.5 cm before the 3 cm riser
+    data["goal"]["position"] = [0.6, 0.5, 0.055]  # on the step top
+    task = load_task(write(tmp_path, data, "mesh.toml"), cache_dir=tmp_path / "cache")
+    part = task.environment_parts[0]
+    assert part.kind == "mesh" and part.mesh is not None
+    assert abs(task.clearance(task.problem.start)) < 1e-4
+    assert abs(task.clearance(task.problem.goal)) < 1e-4
+    data["goal"]["position"] = [0.6, 0.5, 0.045]  # 1 cm into the step
+    with pytest.raises(TaskError, match=r"mesh\.toml: \[goal\] pose penetrates .* by 10\.0"):
+        load_task(write(tmp_path, data, "mesh.toml"), cache_dir=tmp_path / "cache")
+
+
+# --------------------------------------------------------------------------- invalid files
+def _set(data, path, value):
+    *parents, key = path
+    target = data
+    for p in parents:
+        target = target[p]
+    if value is _DELETE:
+        del target[key]
+    else:
+        target[key] = value
+
+
+_DELETE = object()
+
+#: (edits as (key path, value), regex the message must match after "bad.toml: ").
+BAD = {
+    "unknown top key": ([(("colour",), "red")], r"top level: unknown key 'colour'"),
+    "unknown table": ([(("solver",), {"x": 1})], r"unknown key 'solver'"),
+    "unknown object key": ([(("object", "masss"), 1.0)], r"\[object\] unknown key 'masss' \(did you mean 'mass'\?\)"),
+    "unknown env key": ([(("environment", 0, "normall"), [0, 0, 1])], r"\[\[environment\]\] #1 \(plane\) unknown key 'normall'"),
+    "unknown env type": ([(("environment", 0, "type"), "torus")], r"\[\[environment\]\] #1 type must be one of"),
+    "unknown robot key": ([(("robot", "force"), 1.0)], r"\[robot\] unknown key 'force'"),
+    "unknown start key": ([(("start", "quaternion"), [0, 0, 0, 1])], r"\[start\] unknown key 'quaternion'"),
+    "unknown settings key": ([(("settings", "steps"), 3)], r"\[settings\] unknown key 'steps' \(did you mean 'n_steps'\?\)"),
+    "unknown bounds key": ([(("bounds", "torque"), [0, 1])], r"\[bounds\] unknown key 'torque'"),
+    "unknown oracle key": ([(("oracle", "dmax"), 0.1)], r"\[oracle\] unknown key 'dmax'"),
+    "string for int": ([(("settings", "n_steps"), "11")], r"\[settings\] n_steps must be an integer, got a str"),
+    "float for int": ([(("settings", "n_steps"), 11.0)], r"\[settings\] n_steps must be an integer"),
+    "bool for number": ([(("settings", "dt"), True)], r"\[settings\] dt must be a number, got a boolean"),
+    "int for bool": ([(("settings", "sliding"), 1)], r"\[settings\] sliding must be true or false"),
+    "string mass": ([(("object", "mass"), "heavy")], r"\[object\] mass must be a number"),
+    "table for section": ([(("robot",), 3)], r"\[robot\] must be a table, got an int \(3\)"),
+    "short quaternion": ([(("start", "quaternion_xyzw"), [0, 0, 1])], r"^bad\.toml: \[start\] quaternion_xyzw must have 4 entries, got 3$"),
+    "short position": ([(("goal", "position"), [0.5, 0.5])], r"\[goal\] position must have 3 entries, got 2"),
+    "nested position": ([(("goal", "position"), [[0.5, 0.5, 0.0]])], r"\[goal\] position must be a list of 3 numbers, got shape \(1, 3\)"),
+    "string in vector": ([(("goal", "position"), [0.5, "a", 0.0])], r"\[goal\] position must be a list of 3 numbers, got \[0\.5, 'a', 0\.0\]"),
+    "bad bounds shape": ([(("bounds", "position"), [[0, 0, 0], [1, 1, 1], [2, 2, 2]])], r"\[bounds\] position must be a list of 2 lists of 3 numbers, got shape \(3, 3\)"),
+    "ragged robot points": ([(("robot", "points"), [[0, 0, 0], [0, 0]])], r"\[robot\] points must be a list of n >= 1 lists of 3 numbers, got \[\[0, 0, 0\], \[0, 0\]\]"),
+    "robot points shape": ([(("robot", "points"), [[0, 0], [0, 0]])], r"\[robot\] points must be a list of n >= 1 lists of 3 numbers, got shape \(2, 2\)"),
+    "non-unit quaternion": ([(("goal", "quaternion_xyzw"), [0, 0, 0, 1.01])], r"\[goal\] quaternion_xyzw must be a unit quaternion .* got norm 1\.01"),
+    "non-unit wxyz": ([(("start", "quaternion_xyzw"), _DELETE), (("start", "quaternion_wxyz"), [2, 0, 0, 0])], r"\[start\] quaternion_wxyz must be a unit quaternion .* got norm 2"),
+    "both quaternions": ([(("start", "quaternion_wxyz"), [1, 0, 0, 0])], r"\[start\] gives both quaternion_xyzw and quaternion_wxyz"),
+    "no quaternion": ([(("goal", "quaternion_xyzw"), _DELETE)], r"\[goal\] needs an orientation"),
+    "zero mass": ([(("object", "mass"), 0.0)], r"\[object\] mass must be > 0 kg, got 0\.0"),
+    "negative mass": ([(("object", "mass"), -1.0)], r"\[object\] mass must be > 0 kg, got -1\.0"),
+    "missing mass": ([(("object", "mass"), _DELETE)], r"\[object\] mass is required"),
+    "negative friction": ([(("settings", "friction"), -0.1)], r"\[settings\] friction must be >= 0, got -0\.1"),
+    "negative robot friction": ([(("robot", "friction"), -1.0)], r"\[robot\] friction must be >= 0"),
+    "odd friction edges": ([(("settings", "friction_edges"), 5)], r"\[settings\] friction_edges must be even"),
+    "robot count mismatch": ([(("robot", "normals"), [[1, 0, 0]])], r"\[robot\] points and normals must have the same count, got 2 points and 1 normals"),
+    "zero robot normal": ([(("robot", "normals"), [[1, 0, 0], [0, 0, 0]])], r"\[robot\] normals must be non-zero vectors \(row 2\)"),
+    "missing mesh file": ([(("object", "mesh"), "nope/missing.obj")], r"\[object\] mesh file 'nope/missing\.obj' not found"),
+    "missing env mesh": ([(("environment", 0), {"type": "mesh", "mesh": "gone.obj"})], r"\[\[environment\]\] #1 \(mesh\) mesh file 'gone\.obj' not found"),
+    "mesh and points": ([(("object", "points"), "cloud.npy")], r"\[object\] needs exactly one of mesh"),
+    "no environment": ([(("environment",), _DELETE)], r"missing required \[\[environment\]\]"),
+    "no goal": ([(("goal",), _DELETE)], r"missing required table \[goal\]"),
+    "no name": ([(("name",), _DELETE)], r"top level: name is required"),
+    "start outside bounds": ([(("start", "position"), [1.5, 0.5, 0.025])], r"\[start\] position \[1\.5, 0\.5, 0\.025\] lies outside \[bounds\] position"),
+    "goal outside bounds": ([(("goal", "position"), [0.5, -0.1, 0.025])], r"\[goal\] position .* lies outside \[bounds\] position"),
+    "start penetrates": ([(("start", "position"), [0.5, 0.5, 0.02])], r"\[start\] pose penetrates the environment by 5\.000 mm"),
+    "goal penetrates": ([(("goal", "position"), [0.6, 0.5, 0.023])], r"\[goal\] pose penetrates the environment by 2\.000 mm"),
+    "inertia not symmetric": ([(("object", "inertia"), [[1e-4, 1e-5, 0], [0, 1e-4, 0], [0, 0, 1e-4]])], r"\[object\] inertia must be symmetric"),
+    "inertia not positive": ([(("object", "inertia"), [[1e-4, 0, 0], [0, -1e-4, 0], [0, 0, 1e-4]])], r"\[object\] inertia must be positive definite"),
+    "negative resolution": ([(("object", "resolution"), -0.01)], r"\[object\] resolution must be > 0 m"),
+    "bad force bounds": ([(("bounds", "force"), [5.0, 1.0])], r"\[bounds\] force must satisfy 0 <= lower < upper"),
+    "bad oracle": ([(("oracle", "time_smoothing"), -1)], r"\[oracle\] time_smoothing must be >= 0"),
+    "bad disturbance": ([(("oracle", "spatial_disturbances"), [0.01, 0.0])], r"\[oracle\] spatial_disturbances must all be > 0"),
+    "zero sphere radius": ([(("environment", 0), {"type": "sphere", "center": [0, 0, -1], "radius": 0.0})], r"\[\[environment\]\] #1 \(sphere\) radius must be > 0"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_invalid_task_is_refused_naming_the_key(tmp_path, case):
+    edits, pattern = BAD[case]
+    data = copy.deepcopy(base_task())
+    for path, value in edits:
+        _set(data, path, value)
+    path = write(tmp_path, data)
+    with pytest.raises(TaskError) as info:
+        load_task(path)
+    message = str(info.value)
+    assert message.startswith("bad.toml: "), message
+    assert re.search(pattern, message), message
+
+
+def test_invalid_toml_and_missing_file(tmp_path):
+    path = tmp_path / "broken.toml"
+    path.write_text("name = 'x'\n[object\nmesh = 1\n")
+    with pytest.raises(TaskError, match=r"^broken\.toml: invalid TOML"):
+        load_task(path)
+    with pytest.raises(TaskError, match=r"absent\.toml: task file .* does not exist"):
+        load_task(tmp_path / "absent.toml")
+    with pytest.raises(
+        TaskError, match=r"unknown built-in task 'box_psh' \(did you mean 'box_push'\?\)"
+    ):
+        load_builtin("box_psh")
+
+
+def test_task_error_is_value_error():
+    assert issubclass(TaskError, ValueError)
