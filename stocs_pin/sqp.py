@@ -30,10 +30,15 @@ from dataclasses import dataclass, field
 import numpy as np
 import proxsuite
 import scipy.sparse as sp
+from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from .mpcc import INF, InnerMPCC, Iterate
 
 log = logging.getLogger(__name__)
+
+# A pair is pinned by polishing only if its smaller member (relative to its typical
+# magnitude) is at most this fraction of the larger one.
+POLISH_RATIO = 1e-2
 
 
 class Status(enum.Enum):
@@ -100,14 +105,11 @@ class QPOptions:
         eps_abs: absolute primal/dual tolerance. Default 1e-9.
         eps_rel: relative tolerance. Default 0.
         max_iter: proxsuite iteration cap per QP. Default 2000.
-        reuse: keep the QP object and ``update`` it while the sparsity pattern is unchanged
-            (else rebuild each iteration). Default True.
     """
 
     eps_abs: float = 1e-9
     eps_rel: float = 0.0
     max_iter: int = 2000
-    reuse: bool = True
 
     def __post_init__(self):
         if not self.eps_abs > 0 or self.eps_rel < 0:
@@ -181,6 +183,8 @@ class IterationLog:
     qp_status: str
     qp_iterations: int
     qp_time: float
+    qp_mode: str = "plain"
+    """"plain", or "elastic" when the linearisation was infeasible."""
 
 
 @dataclass
@@ -261,8 +265,7 @@ class SQPSolver:
 
     def __init__(self, options: SQPOptions | None = None):
         self.options = options or SQPOptions()
-        self._qp = None
-        self._qp_key = None
+        self._orders: dict = {}
 
     # ------------------------------------------------------------------ merit
     def _violation(self, mpcc: InnerMPCC, it: Iterate, eps: float) -> tuple[float, float]:
@@ -278,39 +281,55 @@ class SQPSolver:
         return float(v.sum()), float(v.max()) if len(v) else 0.0
 
     # ------------------------------------------------------------------ QP
-    def _new_qp(self, H, A, b, C, l, u, elastic: bool):
-        opts = self.options.qp
-        qp = proxsuite.proxqp.sparse.QP(H.shape[0], A.shape[0], C.shape[0])
-        qp.settings.eps_abs = opts.eps_abs
-        qp.settings.eps_rel = opts.eps_rel
-        qp.settings.max_iter = opts.max_iter
-        qp.settings.verbose = False
-        # Closest-feasible ("elastic") mode costs several times more per QP: fallback only.
-        qp.settings.primal_infeasibility_solving = elastic
-        qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
-        qp.init(H, np.zeros(H.shape[0]), A, b, C, l, u)
-        return qp
+    def _row_order(self, B: sp.csr_matrix) -> np.ndarray:
+        """Fill-reducing order of the constraint rows, cached per sparsity pattern.
 
-    def _solve_qp(self, H, A, b, C, l, u):
-        """Solve one QP; returns ``(results, seconds, elastic)``."""
+        proxsuite 0.8 orders its KKT matrix with Eigen's AMD, which moves every node without
+        a diagonal entry -- all constraint rows -- after the variables, so eliminating the
+        equality rows first makes the active inequality block dense (nnz(L) 1.6M instead of
+        ~20k on the box push). Passing all rows as inequalities in reverse Cuthill-McKee order
+        of ``B B^T`` keeps the factor sparse: about 10x faster per QP, same solution.
+        """
+        key = (B.shape, B.nnz, hash(B.indptr.tobytes()), hash(B.indices.tobytes()))
+        if key not in self._orders:
+            pattern = B.copy()
+            pattern.data = np.ones_like(pattern.data)
+            if len(self._orders) >= 4:  # plain and elastic patterns of the current layout
+                self._orders.clear()
+            self._orders[key] = reverse_cuthill_mckee((pattern @ pattern.T).tocsr(), symmetric_mode=True)
+        return self._orders[key]
+
+    def _solve_qp(self, H, A, b, C, l, u, last_resort: bool = False):
+        """Solve ``min 1/2 x'Hx s.t. Ax = b, l <= Cx <= u``; returns ``(results, seconds, solved)``.
+
+        ``results.x`` is the step; duals are not used. Equalities become ``l = u`` rows.
+        With ``last_resort``, an unsolved QP is re-solved in proxsuite's closest-feasible mode.
+        """
         opts = self.options.qp
-        key = (H.shape[0], A.shape[0], C.shape[0], A.nnz, C.nnz)
         t0 = time.perf_counter()
-        if opts.reuse and self._qp is not None and self._qp_key == key:
-            qp = self._qp
-            qp.update(H, None, A, b, C, l, u)
-        else:
-            qp = self._new_qp(H, A, b, C, l, u, elastic=False)
-            self._qp, self._qp_key = qp, key
-        qp.solve()
-        elastic = False
-        if qp.results.info.status != proxsuite.proxqp.PROXQP_SOLVED:
-            # Infeasible linearisation (or proxsuite gave up): elastic re-solve.
-            qp = self._new_qp(H, A, b, C, l, u, elastic=True)
+        B = sp.vstack([C, A]).tocsr()
+        order = self._row_order(B)
+        B = B[order].tocsc()
+        lo = np.concatenate([l, b])[order]
+        hi = np.concatenate([u, b])[order]
+        n = H.shape[0]
+        no_eq = sp.csc_matrix((0, n))
+        status = None
+        for elastic in ((False, True) if last_resort else (False,)):
+            qp = proxsuite.proxqp.sparse.QP(n, 0, B.shape[0])
+            qp.settings.eps_abs = opts.eps_abs
+            qp.settings.eps_rel = opts.eps_rel
+            qp.settings.max_iter = opts.max_iter
+            qp.settings.verbose = False
+            # Closest-feasible ("elastic") mode costs several times more: fallback only.
+            qp.settings.primal_infeasibility_solving = elastic
+            qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
+            qp.init(H, np.zeros(n), no_eq, np.zeros(0), B, lo, hi)
             qp.solve()
-            elastic = True
-            self._qp = None
-        return qp.results, time.perf_counter() - t0, elastic
+            status = qp.results.info.status
+            if status == proxsuite.proxqp.PROXQP_SOLVED:
+                break
+        return qp.results, time.perf_counter() - t0, status == proxsuite.proxqp.PROXQP_SOLVED
 
     # ------------------------------------------------------------------ main loop
     def solve(
@@ -377,10 +396,13 @@ class SQPSolver:
         a, b = mpcc.complementarity_pairs()
         scale = mpcc.variable_scale()
         z = it.values
-        a_smaller = z[a] / scale[a] <= z[b] / scale[b]
+        za, zb = z[a] / scale[a], z[b] / scale[b]
+        # Only clearly identified pairs are pinned; ambiguous ones keep their relaxation.
+        clear = np.minimum(za, zb) <= POLISH_RATIO * np.maximum(za, zb)
+        a_smaller = za <= zb
         mask = np.zeros(mpcc.layout.size, dtype=bool)
-        mask[a[a_smaller]] = True
-        mask[b[~a_smaller]] = True
+        mask[a[clear & a_smaller]] = True
+        mask[b[clear & ~a_smaller]] = True
         return mask
 
     def _run_stage(self, mpcc: InnerMPCC, it: Iterate, eps: float, tol: float, run: "_Run",
@@ -415,28 +437,25 @@ class SQPSolver:
             ceq, Jeq, cin, Jin, lo, hi = mpcc.linearize(it, eps)
             es, ins = mpcc.row_scales()
             dlo, dhi = mpcc.step_bounds(it, opts.max_translation_step, opts.max_rotation_step)
-            n_eq, n_comp = Jeq.shape[0], len(mpcc.complementarity_pairs()[0])
-            n_el = n_eq + n_comp
-            # Elastic variables e (free, quadratic penalty) on the equality and the
-            # complementarity rows keep every linearisation feasible without proxsuite's
-            # much slower closest-feasible mode, and add no inequality rows.
-            A = sp.hstack([sp.diags(es) @ Jeq, sp.identity(n_eq), sp.csc_matrix((n_eq, n_comp))]).tocsc()
+            A = (sp.diags(es) @ Jeq).tocsc()
             b = -es * ceq
-            el_in = sp.vstack([
-                sp.hstack([sp.csc_matrix((n_comp, n_eq)), -sp.identity(n_comp)]),
-                sp.csc_matrix((Jin.shape[0] - n_comp, n_el)),
-            ])
-            C = sp.vstack([
-                sp.hstack([sp.diags(ins) @ Jin, el_in]),
-                sp.hstack([sp.identity(n), sp.csc_matrix((n, n_el))]),
-            ]).tocsc()
+            C = sp.vstack([sp.diags(ins) @ Jin, sp.identity(n)]).tocsc()
             l_all = np.concatenate([np.where(lo <= -INF, -INF, ins * (lo - cin)), dlo])
             u_all = np.concatenate([np.where(hi >= INF, INF, ins * (hi - cin)), dhi])
-            H = sp.diags(np.concatenate([weights, np.full(n_el, opts.elastic_weight)])).tocsc()
             timings.assembly += time.perf_counter() - t0
             if not (np.all(np.isfinite(A.data)) and np.all(np.isfinite(C.data)) and np.all(np.isfinite(b))):
                 return Status.NUMERICAL_FAILURE, "non-finite Jacobian", it
-            results, qp_time, _ = self._solve_qp(H, A, b, C, l_all, u_all)
+            results, qp_time, solved = self._solve_qp(sp.diags(weights).tocsc(), A, b, C, l_all, u_all)
+            qp_mode = "plain"
+            if not solved:
+                qp_mode = "elastic"
+                # Infeasible linearisation: elastic variables e (free, quadratic penalty) on
+                # the equality and complementarity rows make it feasible, as SNOPT's elastic
+                # mode does; proxsuite's closest-feasible mode is the last resort.
+                n_comp = len(mpcc.complementarity_pairs()[0])
+                H, A, C = _elastic(weights, A, C, n_comp, opts.elastic_weight)
+                results, more, _ = self._solve_qp(H, A, b, C, l_all, u_all, last_resort=True)
+                qp_time += more
             timings.qp += qp_time
             run.used += 1
             used_here += 1
@@ -462,7 +481,7 @@ class SQPSolver:
             entry = IterationLog(
                 run.used, eps, viol0, merit0, float(np.max(np.abs(d) / mpcc.variable_scale())),
                 alpha if accepted else 0.0, str(qp_status).rsplit(".", 1)[-1],
-                int(results.info.iter), qp_time,
+                int(results.info.iter), qp_time, qp_mode,
             )
             run.history.append(entry)
             if opts.verbose:
@@ -474,6 +493,20 @@ class SQPSolver:
                     return Status.CONVERGED, "stalled within 10x the tolerance", it
                 return Status.INFEASIBLE, "line search failed to reduce the violation", it
             it = trial
+
+
+def _elastic(weights, A, C, n_comp: int, penalty: float):
+    """Append free elastic variables to the equality rows and the first ``n_comp``
+    inequality rows (the complementarity rows, which only have upper bounds)."""
+    n_eq, n_in = A.shape[0], C.shape[0]
+    n_el = n_eq + n_comp
+    A_el = sp.hstack([A, sp.identity(n_eq), sp.csc_matrix((n_eq, n_comp))]).tocsc()
+    C_el = sp.hstack([C, sp.vstack([
+        sp.hstack([sp.csc_matrix((n_comp, n_eq)), -sp.identity(n_comp)]),
+        sp.csc_matrix((n_in - n_comp, n_el)),
+    ])]).tocsc()
+    H = sp.diags(np.concatenate([weights, np.full(n_el, penalty)])).tocsc()
+    return H, A_el, C_el
 
 
 @dataclass

@@ -40,8 +40,8 @@ class StocsOptions:
         oracle: contact-selection oracle and its parameters.
         sqp: inner solver settings.
         max_outer_iterations: outer iteration cap. Default 20.
-        inner_iterations: QP budget of the first outer iteration. Default 12.
-        inner_iterations_growth: extra QPs allowed per further outer iteration. Default 4.
+        inner_iterations: QP budget of the first outer iteration. Default 20.
+        inner_iterations_growth: extra QPs allowed per further outer iteration. Default 5.
         penetration_tolerance: largest accepted penetration of any cloud point at any step,
             m. Default 1e-3 (1 mm).
         verbose: log one line per outer iteration at INFO level.
@@ -50,8 +50,8 @@ class StocsOptions:
     oracle: OracleOptions = field(default_factory=OracleOptions)
     sqp: SQPOptions = field(default_factory=SQPOptions)
     max_outer_iterations: int = 20
-    inner_iterations: int = 12
-    inner_iterations_growth: int = 4
+    inner_iterations: int = 20
+    inner_iterations_growth: int = 5
     penetration_tolerance: float = 1e-3
     verbose: bool = False
 
@@ -301,10 +301,14 @@ def solve(
         if sqp_res.converged and penetration <= opts.penetration_tolerance:
             status, message, success = Status.CONVERGED, "converged", True
             break
-        if sqp_res.converged and not grew and k > 1:
-            status, message = Status.INFEASIBLE, (
-                f"stalled: whole-cloud penetration {penetration:.2e} m but the oracle found no new point")
-            break
+        if not grew and k > 1:
+            if sqp_res.converged:
+                status, message = Status.INFEASIBLE, (
+                    f"stalled: whole-cloud penetration {penetration:.2e} m but the oracle found no new point")
+                break
+            if sqp_res.status is Status.INFEASIBLE:
+                status, message = Status.INFEASIBLE, f"inner problem locally infeasible: {sqp_res.message}"
+                break
     return _result(problem, mpcc, it, index_sets, history, logs, closest, success, status, message,
                    time.perf_counter() - t_start, cloud)
 
