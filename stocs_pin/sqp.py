@@ -378,8 +378,12 @@ class SQPSolver:
                 finally:
                     mpcc.fixed_zero = None
                 if p_status is Status.CONVERGED:
-                    it, polished = p_it, True
-                    break
+                    it = p_it
+                    a, b = mpcc.complementarity_pairs()
+                    if not len(a) or np.max(it.values[a] * it.values[b]) <= schedule[-1]:
+                        polished = True
+                        break
+                    # Ambiguous pairs kept their relaxation: go on down the schedule.
         t0 = time.perf_counter()
         mpcc.refresh_frames(it)
         res = residuals(mpcc, it, eps)
