@@ -372,15 +372,16 @@ class SQPSolver:
             if opts.scholtes.polish and eps <= opts.scholtes.polish_below and run.budget > run.used:
                 mpcc.fixed_zero = self._polish_mask(mpcc, it)
                 try:
+                    # Pinned pairs are exact; the ambiguous rest goes straight to eps_min.
                     p_status, _, p_it = self._run_stage(
-                        mpcc, it, eps, opts.tolerance, run, limit=opts.scholtes.polish_iterations
+                        mpcc, it, schedule[-1], opts.tolerance, run, limit=opts.scholtes.polish_iterations
                     )
                 finally:
                     mpcc.fixed_zero = None
                 if p_status is Status.CONVERGED:
                     it = p_it
                     a, b = mpcc.complementarity_pairs()
-                    if not len(a) or np.max(it.values[a] * it.values[b]) <= schedule[-1]:
+                    if not len(a) or np.max(it.values[a] * it.values[b]) <= schedule[-1] * (1 + 1e-3):
                         polished = True
                         break
                     # Ambiguous pairs kept their relaxation: go on down the schedule.
@@ -391,7 +392,7 @@ class SQPSolver:
         timings = run.timings
         timings.other = max(0.0, time.perf_counter() - t_start - timings.qp - timings.assembly)
         if polished:
-            message = "polished: complementarity exact"
+            message = "polished: pinned pairs exact, the others within eps_min"
         return SQPResult(status, it, run.used, eps, res, timings, run.history, message)
 
     @staticmethod
