@@ -60,7 +60,7 @@ class ScholtesOptions:
 
     Attributes:
         eps_initial: first relaxation (N m for contact pairs); default 1e-4.
-        eps_min: final relaxation; 1e-4 is the paper's complementarity threshold. Default 1e-6.
+        eps_min: final relaxation; the paper's complementarity threshold 1e-4 is the default.
         reduction: factor between stages, in (0, 1). Default 0.01.
         stage_tolerance: scaled feasibility tolerance of the intermediate stages (looser
             than the final one, since they only warm-start the next). Default 1e-5.
@@ -71,7 +71,7 @@ class ScholtesOptions:
     """
 
     eps_initial: float = 1e-4
-    eps_min: float = 1e-6
+    eps_min: float = 1e-4
     reduction: float = 0.01
     stage_tolerance: float = 1e-5
     polish: bool = True

@@ -56,8 +56,10 @@ def physics_residuals(mpcc, it):
 
 
 def solve(pb, options=None):
+    # The inner-solver tests ask for complementarity 1e-6, below the 1e-4 default.
+    options = options or SQPOptions(scholtes=ScholtesOptions(eps_min=1e-6))
     mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
-    result = SQPSolver(options or SQPOptions()).solve(mpcc, mpcc.initial_iterate())
+    result = SQPSolver(options).solve(mpcc, mpcc.initial_iterate())
     return mpcc, result
 
 
