@@ -38,37 +38,51 @@ def _geometry(args) -> int:
     return 0
 
 
-def _demo(args) -> int:
-    """The built-in default job: the box-push inner MPCC on a plane, solved by our SQP."""
-    import pinocchio as pin
+def _load_task(spec: str):
+    from .tasks import builtin_tasks, load_builtin, load_task
 
-    from .geometry.sdf import HalfSpace
-    from .mpcc import InnerMPCC
-    from .problem import Bounds, RigidObject, RobotContact, TrajectoryProblem
-    from .sqp import SQPOptions, SQPSolver
+    if spec in builtin_tasks():
+        return load_builtin(spec)
+    return load_task(spec)
 
-    side, mass = 0.05, 0.1
-    body = RigidObject(mass, [side / 2] * 3, np.eye(3) * mass * 2 * side**2 / 12, size=side * np.sqrt(3))
-    robot = RobotContact(
-        [[0.025, 0, 0.04], [0.02, 0, 0.025], [0.03, 0, 0.025], [0.025, 0, 0.01]], [[0, 1, 0]] * 4, 1.0
-    )
-    start = pin.SE3(np.eye(3), np.array([0.5, 0.5, 0.0]))
-    goal = pin.SE3(np.eye(3), np.array([0.5, 0.5 + args.distance, 0.0]))
-    pb = TrajectoryProblem(HalfSpace(), body, robot, start, goal, n_steps=11,
-                           bounds=Bounds(position=np.array([[0.0] * 3, [1.0] * 3])))
-    corners = np.array([[0, 0, 0], [side, 0, 0], [0, side, 0], [side, side, 0]], float)
-    mpcc = InnerMPCC(pb, [corners] * pb.n_steps)
-    t0 = time.perf_counter()
-    res = SQPSolver(SQPOptions(verbose=args.verbose > 0)).solve(mpcc, mpcc.initial_iterate())
-    wall = time.perf_counter() - t0
-    r = res.residuals
-    print(f"box push {args.distance:g} m on a plane, 4 bottom corners as the index set, T = {pb.n_steps}")
-    print(f"status      {res.status.value} {res.message}")
-    print(f"SQP         {res.iterations} QPs in {wall:.2f} s ({res.timings.qp:.2f} s in proxsuite)")
-    print(f"residuals   penetration {r.penetration:.1e} m, complementarity {r.complementarity:.1e}, "
-          f"balance {r.balance_force:.1e} N, {r.balance_torque:.1e} N m")
-    print(f"final pose  {np.round(res.iterate.positions[-1], 4).tolist()} (goal {goal.translation.tolist()})")
-    return 0 if res.converged else 1
+
+def _solve(args) -> int:
+    from .oracle import OracleKind
+    from .stocs import solve, stocs_options_for
+
+    task = _load_task(args.task)
+    options = stocs_options_for(task, OracleKind.parse(args.oracle), verbose=not args.quiet)
+    if not args.quiet:
+        print(f"{task.name}: {task.n_points} points, T = {task.problem.n_steps}, oracle {args.oracle}")
+    result = solve(task.problem, task.points, options)
+    _print_summary(result)
+    if args.out is not None:
+        npz, js = result.save(Path(args.out) / task.name)
+        if not args.quiet:
+            print(f"saved       {npz} and {js}")
+    return 0 if result.success else 1
+
+
+def _print_summary(result) -> None:
+    print(f"success     {result.success} ({result.status}: {result.message})")
+    print(f"outer       {result.outer_iterations} iterations, "
+          f"{np.mean([len(i) for i in result.contact_indices]):.2f} index points per step, {result.time:.2f} s")
+    print(f"residuals   whole-cloud penetration {result.penetration:.1e} m, complementarity "
+          f"{result.complementarity:.1e}, balance {result.balance_force:.1e} N / {result.balance_torque:.1e} N m")
+
+
+def _show(args) -> int:
+    from .stocs import StocsResult
+
+    result = StocsResult.load(args.result)
+    _print_summary(result)
+    print("step  position (m)                   quaternion xyzw                      contacts  robot |F| (N)")
+    for t, row in enumerate(result.pose_array):
+        n_active = len(result.active_contacts()[t][0])
+        f_robot = np.linalg.norm(result.robot_forces[t].sum(axis=0)) if result.robot_forces.size else 0.0
+        print(f"{t:4d}  {np.array2string(row[:3], precision=4):30s} {np.array2string(row[3:], precision=4):36s}"
+              f" {n_active:8d}  {f_robot:8.3f}")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,9 +93,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more output (repeatable)")
     parser.add_argument("-q", "--quiet", action="store_true", help="only errors")
     sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="solve the built-in box-push inner problem (default job)")
-    demo.add_argument("--distance", type=float, default=0.2, help="push distance in m (default 0.2)")
-    demo.set_defaults(func=_demo)
+    sol = sub.add_parser("solve", help="plan a task (a TOML file or a built-in task name)")
+    sol.add_argument("task", help="task file, or a built-in name (box_push, box_pivot, ...)")
+    sol.add_argument("--oracle", default="TAMVO+SD+TS",
+                     help="MVO, TAMVO, TAMVO+SD, TAMVO+TS, TAMVO+SD+TS (default) or ALL")
+    sol.add_argument("--out", type=Path, default=None, help="folder for the result (.npz + .json)")
+    sol.set_defaults(func=_solve)
+    show = sub.add_parser("show", help="summarise a saved result")
+    show.add_argument("result", type=Path, help="result file (.npz or .json, or their common stem)")
+    show.set_defaults(func=_show)
     geo = sub.add_parser("geometry", help="load a mesh, sample its surface, print mass properties")
     geo.add_argument("mesh", type=Path, help="OBJ/STL/OFF/DAE file")
     geo.add_argument("--scale", type=float, default=1.0, help="uniform scale (default 1)")
@@ -98,6 +118,8 @@ def main(argv=None) -> int:
     logging.basicConfig(level=level, format="%(message)s")
     try:
         return args.func(args)
+    except BrokenPipeError:  # e.g. piped into head
+        return 0
     except (ValueError, OSError) as exc:
         print(f"stocs-pin: error: {exc}", file=sys.stderr)
         return 2

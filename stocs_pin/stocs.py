@@ -240,6 +240,18 @@ def _atomic_write(path: Path, writer) -> None:
         raise
 
 
+def stocs_options_for(task, kind=None, **overrides) -> StocsOptions:
+    """Options for a loaded :class:`~stocs_pin.tasks.Task`, with its oracle parameters."""
+    from .oracle import OracleKind
+
+    o = task.oracle
+    oracle = OracleOptions(
+        kind=kind or OracleKind.TAMVO_SD_TS, d_max=o.d_max, uniqueness=o.uniqueness,
+        time_smoothing=o.time_smoothing, spatial_disturbances=o.spatial_disturbances,
+    )
+    return StocsOptions(oracle=oracle, **overrides)
+
+
 def solve(
     problem: TrajectoryProblem,
     cloud: np.ndarray,

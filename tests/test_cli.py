@@ -28,6 +28,19 @@ def test_missing_file_is_exit_code_2_naming_the_file(capsys, tmp_path):
     assert "nope.obj" in capsys.readouterr().err
 
 
-def test_demo_solves(capsys):
-    assert main(["-q", "demo", "--distance", "0.1"]) == 0
-    assert "converged" in capsys.readouterr().out
+def test_solve_a_builtin_task_then_show_it(capsys, tmp_path):
+    assert main(["solve", "box_push", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "success     True" in out
+    assert (tmp_path / "box_push.npz").is_file() and (tmp_path / "box_push.json").is_file()
+    assert main(["show", str(tmp_path / "box_push.json")]) == 0
+    assert "quaternion xyzw" in capsys.readouterr().out
+
+
+def test_bad_task_and_bad_oracle_are_exit_code_2(capsys, tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\nfoo = 1\n')
+    assert main(["solve", str(bad)]) == 2
+    assert "bad.toml" in capsys.readouterr().err
+    assert main(["solve", "box_push", "--oracle", "best"]) == 2
+    assert "unknown oracle" in capsys.readouterr().err
