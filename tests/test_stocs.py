@@ -1,0 +1,91 @@
+"""End-to-end STOCS on built-in tasks, every claim checked by stocs_pin.verify."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from stocs_pin.oracle import OracleKind
+from stocs_pin.problem import TrajectoryProblem
+from stocs_pin.stocs import StocsResult, solve, stocs_options_for
+from stocs_pin.tasks import load_builtin
+from stocs_pin.verify import check
+
+TASKS = ["box_push", "box_pivot", "ltool_rotate", "sphere_roll", "blob_pivot"]
+
+
+@pytest.fixture(scope="module")
+def solved():
+    out = {}
+    for name in TASKS:
+        task = load_builtin(name)
+        out[name] = (task, solve(task.problem, task.points, stocs_options_for(task)))
+    return out
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_builtin_task_solves_and_the_physics_holds(solved, name):
+    task, result = solved[name]
+    assert result.success, result.message
+    phys = check(task.problem, result, task.points)
+    assert phys.penetration <= 1e-3, phys
+    assert phys.balance_force <= 1e-6 and phys.balance_torque <= 1e-6, phys
+    assert phys.friction_cone <= 1e-9, phys
+    assert phys.complementarity <= 1e-4 * (1 + 1e-3), phys
+    assert phys.start_error <= task.problem.start_tolerance + 1e-9, phys
+    assert phys.goal_error <= task.problem.goal_tolerance + 1e-9, phys
+    # The solver's own report agrees with the independent check.
+    assert result.penetration == pytest.approx(phys.penetration, abs=1e-9)
+
+
+def test_result_round_trip_is_exact(solved, tmp_path):
+    _, result = solved["box_pivot"]
+    result.save(tmp_path / "r")
+    back = StocsResult.load(tmp_path / "r.json")
+    np.testing.assert_array_equal(back.pose_array, result.pose_array)
+    np.testing.assert_array_equal(back.robot_forces, result.robot_forces)
+    for a, b in zip(back.contact_forces, result.contact_forces):
+        np.testing.assert_array_equal(a, b)
+    for ha, hb in zip(back.index_history, result.index_history):
+        for a, b in zip(ha, hb):
+            np.testing.assert_array_equal(a, b)
+    assert back.summary() == result.summary()
+    assert [p.isApprox(q, 0.0) for p, q in zip(back.poses, result.poses)]
+
+
+def test_index_sets_only_grow(solved):
+    _, result = solved["box_pivot"]
+    for older, newer in zip(result.index_history, result.index_history[1:]):
+        for a, b in zip(older, newer):
+            assert np.array_equal(b[: len(a)], a)
+
+
+def test_deterministic(solved):
+    task, first = solved["box_push"]
+    second = solve(task.problem, task.points, stocs_options_for(task))
+    np.testing.assert_array_equal(first.pose_array, second.pose_array)
+    for a, b in zip(first.contact_forces, second.contact_forces):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_impossible_task_reports_failure_with_a_reason():
+    task = load_builtin("box_push")
+    pb = task.problem
+    lifted = pin.SE3(pb.goal.rotation, pb.goal.translation + np.array([0.0, 0.0, 0.1]))
+    # No robot: nothing can lift the box.
+    problem = TrajectoryProblem(pb.environment, pb.body, None, pb.start, lifted, pb.start_tolerance,
+                                pb.goal_tolerance, pb.n_steps, pb.dt, pb.friction, pb.friction_edges,
+                                pb.sliding, pb.quasi_dynamic, pb.bounds)
+    result = solve(problem, task.points, stocs_options_for(task, max_outer_iterations=3, inner_iterations=6))
+    assert not result.success
+    assert result.message and result.status != "converged"
+
+
+@pytest.mark.parametrize("kind", [OracleKind.MVO, OracleKind.TAMVO, OracleKind.TAMVO_SD])
+def test_a_reported_success_is_always_physical(kind):
+    """Other oracles may fail (the paper's Table I); a claimed success must hold up."""
+    task = load_builtin("box_push")
+    result = solve(task.problem, task.points, stocs_options_for(task, kind))
+    if result.success:
+        assert check(task.problem, result, task.points).passes(task.problem, complementarity=1e-4 * (1 + 1e-3))
+    else:
+        assert result.message
