@@ -104,18 +104,22 @@ class QPOptions:
     Attributes:
         eps_abs: absolute primal/dual tolerance. Default 1e-9.
         eps_rel: relative tolerance. Default 0.
-        max_iter: proxsuite iteration cap per QP. Default 2000.
+        max_iter: proxsuite iteration cap of the plain QP; a feasible linearisation needs
+            a few tens to ~200, and proxsuite spends the whole cap before it calls a QP
+            infeasible, so the cap is also the price of detecting infeasibility. Default 400.
+        max_iter_elastic: cap of the elastic re-solve. Default 2000.
     """
 
     eps_abs: float = 1e-9
     eps_rel: float = 0.0
-    max_iter: int = 2000
+    max_iter: int = 400
+    max_iter_elastic: int = 2000
 
     def __post_init__(self):
         if not self.eps_abs > 0 or self.eps_rel < 0:
             raise ValueError(f"QP tolerances must be positive, got eps_abs={self.eps_abs}, eps_rel={self.eps_rel}")
-        if self.max_iter < 1:
-            raise ValueError(f"max_iter must be >= 1, got {self.max_iter}")
+        if self.max_iter < 1 or self.max_iter_elastic < 1:
+            raise ValueError(f"max_iter and max_iter_elastic must be >= 1, got {self.max_iter}, {self.max_iter_elastic}")
 
 
 @dataclass(frozen=True)
@@ -319,7 +323,7 @@ class SQPSolver:
             qp = proxsuite.proxqp.sparse.QP(n, 0, B.shape[0])
             qp.settings.eps_abs = opts.eps_abs
             qp.settings.eps_rel = opts.eps_rel
-            qp.settings.max_iter = opts.max_iter
+            qp.settings.max_iter = opts.max_iter_elastic if last_resort else opts.max_iter
             qp.settings.verbose = False
             # Closest-feasible ("elastic") mode costs several times more: fallback only.
             qp.settings.primal_infeasibility_solving = elastic
@@ -374,7 +378,8 @@ class SQPSolver:
                 try:
                     # Pinned pairs are exact; the ambiguous rest goes straight to eps_min.
                     p_status, _, p_it = self._run_stage(
-                        mpcc, it, schedule[-1], opts.tolerance, run, limit=opts.scholtes.polish_iterations
+                        mpcc, it, schedule[-1], opts.tolerance, run, limit=opts.scholtes.polish_iterations,
+                        elastic=False,  # an infeasible pinned problem means a wrong guess: give up
                     )
                 finally:
                     mpcc.fixed_zero = None
@@ -411,7 +416,7 @@ class SQPSolver:
         return mask
 
     def _run_stage(self, mpcc: InnerMPCC, it: Iterate, eps: float, tol: float, run: "_Run",
-                   limit: int | None = None):
+                   limit: int | None = None, elastic: bool = True):
         """SQP iterations at fixed eps until the scaled violation is <= tol.
 
         Returns ``(status, message, iterate)``; ``run`` accumulates counts and timings.
@@ -452,6 +457,10 @@ class SQPSolver:
                 return Status.NUMERICAL_FAILURE, "non-finite Jacobian", it
             results, qp_time, solved = self._solve_qp(sp.diags(weights).tocsc(), A, b, C, l_all, u_all)
             qp_mode = "plain"
+            if not solved and not elastic:
+                run.used += 1
+                timings.qp += qp_time
+                return Status.INFEASIBLE, "infeasible linearisation", it
             if not solved:
                 qp_mode = "elastic"
                 # Infeasible linearisation: elastic variables e (free, quadratic penalty) on
