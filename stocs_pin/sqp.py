@@ -432,6 +432,7 @@ class SQPSolver:
         weights[mpcc.motion_mask()] *= opts.motion_weight
         n = mpcc.layout.size
         used_here = 0
+        go_elastic = False
         while True:
             t0 = time.perf_counter()
             mpcc.refresh_frames(it)
@@ -455,7 +456,9 @@ class SQPSolver:
             timings.assembly += time.perf_counter() - t0
             if not (np.all(np.isfinite(A.data)) and np.all(np.isfinite(C.data)) and np.all(np.isfinite(b))):
                 return Status.NUMERICAL_FAILURE, "non-finite Jacobian", it
-            results, qp_time, solved = self._solve_qp(sp.diags(weights).tocsc(), A, b, C, l_all, u_all)
+            qp_time, solved = 0.0, False
+            if not go_elastic:
+                results, qp_time, solved = self._solve_qp(sp.diags(weights).tocsc(), A, b, C, l_all, u_all)
             qp_mode = "plain"
             if not solved and not elastic:
                 run.used += 1
@@ -470,6 +473,12 @@ class SQPSolver:
                 H, A, C = _elastic(weights, A, C, n_comp, opts.elastic_weight)
                 results, more, _ = self._solve_qp(H, A, b, C, l_all, u_all, last_resort=True)
                 qp_time += more
+                # Proving a QP infeasible costs proxsuite its whole iteration cap, so stay
+                # elastic while the elastic variables are still needed.
+                e = np.asarray(results.x)[n:]
+                go_elastic = bool(e.size) and float(np.max(np.abs(e))) > opts.tolerance
+            else:
+                go_elastic = False
             timings.qp += qp_time
             run.used += 1
             used_here += 1
