@@ -175,7 +175,7 @@ class Iterate:
     rotations: np.ndarray
     values: np.ndarray
 
-    def copy(self) -> "Iterate":
+    def copy(self) -> Iterate:
         return Iterate(self.positions.copy(), self.rotations.copy(), self.values.copy())
 
     @property
@@ -383,7 +383,7 @@ class InnerMPCC:
         it.values[L.step(VEL)] = np.clip(v, lo[L.step(VEL)], hi[L.step(VEL)])
         it.values[L.step(ANG)] = np.clip(w, lo[L.step(ANG)], hi[L.step(ANG)])
 
-    def transfer(self, old: "InnerMPCC", it: Iterate) -> Iterate:
+    def transfer(self, old: InnerMPCC, it: Iterate) -> Iterate:
         """Map an iterate of ``old`` (a subset index set, extended by appending) to this one.
 
         Existing variables keep their values; forces of new points start at zero and their

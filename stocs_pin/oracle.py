@@ -42,7 +42,7 @@ class OracleKind(enum.Enum):
     ALL = "ALL"
 
     @classmethod
-    def parse(cls, text: str) -> "OracleKind":
+    def parse(cls, text: str) -> OracleKind:
         key = text.strip().upper().replace("_", "+").replace("-", "+")
         for kind in cls:
             if kind.value == key:

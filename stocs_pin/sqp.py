@@ -415,7 +415,7 @@ class SQPSolver:
         mask[b[clear & ~a_smaller]] = True
         return mask
 
-    def _run_stage(self, mpcc: InnerMPCC, it: Iterate, eps: float, tol: float, run: "_Run",
+    def _run_stage(self, mpcc: InnerMPCC, it: Iterate, eps: float, tol: float, run: _Run,
                    limit: int | None = None, elastic: bool = True):
         """SQP iterations at fixed eps until the scaled violation is <= tol.
 

@@ -131,7 +131,7 @@ class StocsResult:
             "success": self.success,
             "status": self.status,
             "message": self.message,
-            "n_steps": int(len(self.pose_array)),
+            "n_steps": len(self.pose_array),
             "outer_iterations": self.outer_iterations,
             "average_index_points": float(np.mean([len(i) for i in self.contact_indices])),
             "penetration": self.penetration,
@@ -170,7 +170,7 @@ class StocsResult:
         return npz_path, json_path
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "StocsResult":
+    def load(cls, path: str | os.PathLike) -> StocsResult:
         base = Path(path)
         if base.suffix in (".npz", ".json"):
             base = base.with_suffix("")

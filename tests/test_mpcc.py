@@ -3,12 +3,11 @@
 import numpy as np
 import pinocchio as pin
 import pytest
+from fd import central_jacobian, relative_error
 
 from stocs_pin.geometry.sdf import HalfSpace, SignedDistanceField, as_points
 from stocs_pin.mpcc import InnerMPCC, pyramid_edges
 from stocs_pin.problem import Bounds, RigidObject, RobotContact, TrajectoryProblem
-
-from fd import central_jacobian, relative_error
 
 
 class Ball(SignedDistanceField):

@@ -57,7 +57,7 @@ def main(argv=None) -> int:
                              outer_iterations=result.outer_iterations, index_points=idx, time_s=wall,
                              penetration=phys.penetration, complementarity=phys.complementarity,
                              balance=max(phys.balance_force, phys.balance_torque), message=result.message))
-            print(f"{name:14s} {kind.value:12s} {task.n_points:7d} {str(ok):>5s} {result.outer_iterations:5d} "
+            print(f"{name:14s} {kind.value:12s} {task.n_points:7d} {ok!s:>5s} {result.outer_iterations:5d} "
                   f"{idx:8.2f} {wall:7.2f}  {phys.penetration:9.1e} {phys.complementarity:8.1e} "
                   f"{max(phys.balance_force, phys.balance_torque):9.1e}  {result.message}", flush=True)
     if args.csv:

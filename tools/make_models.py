@@ -19,9 +19,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from stocs_pin.geometry import shapes  # noqa: E402
-from stocs_pin.geometry.mass import mass_properties  # noqa: E402
-from stocs_pin.geometry.mesh import TriangleMesh, save_obj  # noqa: E402
+from stocs_pin.geometry import shapes
+from stocs_pin.geometry.mass import mass_properties
+from stocs_pin.geometry.mesh import TriangleMesh, save_obj
 
 #: Hard cap on any committed model file.
 MAX_FILE_BYTES = 2 * 1024 * 1024

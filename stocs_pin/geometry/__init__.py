@@ -1,6 +1,7 @@
 """Geometry layer: meshes, point clouds, mass properties and environment SDFs."""
 
 from . import shapes
+from .grid import GridBakeInfo, GridSDF, default_cache_dir
 from .mass import MassProperties, mass_properties
 from .mesh import MeshError, TriangleMesh, load_mesh, save_obj
 from .pointcloud import (
@@ -10,7 +11,6 @@ from .pointcloud import (
     sample_surface,
     surface_points_with_normals,
 )
-from .grid import GridBakeInfo, GridSDF, default_cache_dir
 from .query import ClosestPointQuery, ClosestPointResult, PointsBelowResult, brute_force_closest
 from .sdf import Box, Capsule, HalfSpace, SignedDistanceField, Sphere, Union, as_points
 
@@ -21,18 +21,18 @@ __all__ = [
     "ClosestPointResult",
     "GridBakeInfo",
     "GridSDF",
-    "PointsBelowResult",
-    "Sphere",
-    "Union",
-    "brute_force_closest",
-    "default_cache_dir",
     "HalfSpace",
     "MassProperties",
     "MeshError",
     "PointCloudError",
+    "PointsBelowResult",
     "SignedDistanceField",
+    "Sphere",
     "TriangleMesh",
+    "Union",
     "as_points",
+    "brute_force_closest",
+    "default_cache_dir",
     "load_mesh",
     "load_point_cloud",
     "mass_properties",

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["MeshError", "TriangleMesh", "load_mesh", "save_obj", "MESH_SUFFIXES"]
+__all__ = ["MESH_SUFFIXES", "MeshError", "TriangleMesh", "load_mesh", "save_obj"]
 
 #: File suffixes ``load_mesh`` accepts (lower case). Other suffixes are passed to Coal.
 MESH_SUFFIXES = (".obj", ".stl", ".off", ".dae")

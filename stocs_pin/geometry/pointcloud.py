@@ -24,12 +24,12 @@ from scipy.spatial import cKDTree
 from .mesh import MeshError, TriangleMesh
 
 __all__ = [
+    "POINT_CLOUD_SUFFIXES",
     "PointCloudError",
     "load_point_cloud",
+    "sample_count",
     "sample_surface",
     "surface_points_with_normals",
-    "sample_count",
-    "POINT_CLOUD_SUFFIXES",
 ]
 
 POINT_CLOUD_SUFFIXES = (".ply", ".xyz", ".txt", ".npy")

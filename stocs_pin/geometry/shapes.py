@@ -20,21 +20,21 @@ import numpy as np
 from .mesh import TriangleMesh
 
 __all__ = [
-    "box",
-    "icosphere",
-    "cylinder",
-    "bottle",
-    "revolution",
-    "l_tool",
     "blob",
-    "open_basket",
+    "bottle",
+    "bowl",
+    "box",
+    "curve",
+    "cylinder",
     "extrude_polygon",
     "heightfield_solid",
+    "icosphere",
+    "l_tool",
+    "open_basket",
     "plane_slab",
-    "step",
+    "revolution",
     "slope",
-    "bowl",
-    "curve",
+    "step",
 ]
 
 
