@@ -108,12 +108,16 @@ class QPOptions:
             a few tens to ~200, and proxsuite spends the whole cap before it calls a QP
             infeasible, so the cap is also the price of detecting infeasibility. Default 400.
         max_iter_elastic: cap of the elastic re-solve. Default 2000.
+        eps_primal_infeasibility: proxsuite's primal infeasibility test threshold; a loose
+            value ends a hopeless plain QP early (a false alarm only costs an elastic
+            re-solve, never a wrong step). Default 1e-2.
     """
 
     eps_abs: float = 1e-9
     eps_rel: float = 0.0
     max_iter: int = 400
     max_iter_elastic: int = 2000
+    eps_primal_infeasibility: float = 1e-2
 
     def __post_init__(self):
         if not self.eps_abs > 0 or self.eps_rel < 0:
@@ -324,6 +328,7 @@ class SQPSolver:
             qp.settings.eps_abs = opts.eps_abs
             qp.settings.eps_rel = opts.eps_rel
             qp.settings.max_iter = opts.max_iter_elastic if last_resort else opts.max_iter
+            qp.settings.eps_primal_inf = opts.eps_primal_infeasibility
             qp.settings.verbose = False
             # Closest-feasible ("elastic") mode costs several times more: fallback only.
             qp.settings.primal_infeasibility_solving = elastic
