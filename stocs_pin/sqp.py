@@ -64,8 +64,9 @@ class ScholtesOptions:
         reduction: factor between stages, in (0, 1). Default 0.01.
         stage_tolerance: scaled feasibility tolerance of the intermediate stages (looser
             than the final one, since they only warm-start the next). Default 1e-5.
-        polish: after a converged stage with eps <= polish_below, try to fix one member
-            of each pair at zero and solve for exact complementarity. Default True.
+        polish: after a converged intermediate stage with eps <= polish_below, pin the
+            clearly identified member of each pair at zero and solve the rest at eps_min,
+            skipping the remaining stages when that works. Default True.
         polish_below: largest eps at which polishing is tried. Default 1e-4.
         polish_iterations: QP budget of one polishing attempt. Default 3.
     """
@@ -350,10 +351,10 @@ class SQPSolver:
     ) -> SQPResult:
         """Solve ``mpcc`` from ``iterate`` down the Scholtes schedule.
 
-        After each converged stage with ``eps <= scholtes.polish_below`` the solver tries
-        to *polish*: it fixes the smaller member (relative to its typical magnitude) of
-        every complementarity pair at zero and solves the remaining smooth feasibility
-        problem; on success complementarity holds exactly, else the schedule goes on.
+        After each converged intermediate stage with ``eps <= scholtes.polish_below`` the
+        solver tries to *polish*: it pins the clearly smaller member (relative to its typical
+        magnitude) of each complementarity pair at zero and solves the rest at ``eps_min``;
+        on success the remaining stages are skipped, else the schedule goes on.
 
         Args:
             mpcc: the inner problem.
@@ -378,7 +379,9 @@ class SQPSolver:
             status, message, it = self._run_stage(mpcc, it, eps, tol, run)
             if status is not Status.CONVERGED:
                 break
-            if opts.scholtes.polish and eps <= opts.scholtes.polish_below and run.budget > run.used:
+            # Polishing jumps from an intermediate stage straight to eps_min; once the final
+            # stage has converged there is nothing left to gain.
+            if opts.scholtes.polish and not final and eps <= opts.scholtes.polish_below and run.budget > run.used:
                 mpcc.fixed_zero = self._polish_mask(mpcc, it)
                 try:
                     # Pinned pairs are exact; the ambiguous rest goes straight to eps_min.
