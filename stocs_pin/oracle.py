@@ -31,6 +31,11 @@ import pinocchio as pin
 from .geometry.sdf import SignedDistanceField
 
 
+# Plain CITO (the ALL oracle) on more points than this per step is refused: the MPCC
+# would have millions of variables.
+ALL_POINTS_LIMIT = 2000
+
+
 class OracleKind(enum.Enum):
     """Which oracle; see the module docstring for the maths."""
 
@@ -169,6 +174,11 @@ def select(
     T = len(positions)
     cloud = closest.cloud
     if options.kind is OracleKind.ALL:
+        if len(cloud) > ALL_POINTS_LIMIT:
+            raise ValueError(
+                f"the ALL oracle puts every point at every step: {len(cloud)} points x {T} steps "
+                f"is beyond plain CITO's reach (limit {ALL_POINTS_LIMIT} points); subsample the cloud"
+            )
         everything = np.arange(len(cloud))
         return [_append_unique(cloud, old, everything, -1.0) for old in index_sets]
     # Candidates per step (Alg. 2, lines 3-12), all poses in one batched query.

@@ -104,3 +104,13 @@ def test_oracle_names_parse_and_bad_options_fail():
         OracleOptions(uniqueness=-1.0)
     with pytest.raises(ValueError, match="spatial_disturbances"):
         OracleOptions(spatial_disturbances=(0.0,))
+
+
+def test_all_refuses_dense_clouds():
+    rng = np.random.default_rng(0)
+    cloud = rng.normal(size=(5000, 3))
+    R = np.tile(np.eye(3), (3, 1, 1))
+    x = np.zeros((3, 3))
+    with pytest.raises(ValueError, match="ALL oracle"):
+        select(OracleOptions(kind=OracleKind.ALL), ClosestPoints(cloud, HalfSpace()), R, x,
+               [np.zeros(0, np.int64)] * 3)

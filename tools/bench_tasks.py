@@ -40,18 +40,26 @@ def run(task, kind, points=None):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", default=",".join(builtin_tasks()), help="comma-separated built-in tasks")
-    parser.add_argument("--oracles", default="TAMVO+SD+TS", help="comma-separated oracles, or 'all'")
+    parser.add_argument("--oracles", default="TAMVO+SD+TS",
+                        help="comma-separated oracles, or 'paper' for the five oracles of Table I")
     parser.add_argument("--scaling", default=None, help="task to re-run at 1k / 70k / 1M points")
     parser.add_argument("--csv", default=None, help="also write the rows to this CSV file")
     args = parser.parse_args(argv)
-    kinds = list(OracleKind) if args.oracles == "all" else [OracleKind.parse(k) for k in args.oracles.split(",")]
+    if args.oracles == "paper":
+        kinds = [k for k in OracleKind if k is not OracleKind.ALL]
+    else:
+        kinds = [OracleKind.parse(k) for k in args.oracles.split(",")]
     rows = []
     print(f"{'task':14s} {'oracle':12s} {'points':>7s} {'ok':>5s} {'outer':>5s} {'idx/step':>8s} {'time s':>7s}  "
           f"{'penetr. m':>9s} {'compl.':>8s} {'balance N':>9s}  message")
     for name in args.tasks.split(","):
         task = load_builtin(name)
         for kind in kinds:
-            result, phys, ok, wall = run(task, kind)
+            try:
+                result, phys, ok, wall = run(task, kind)
+            except ValueError as exc:  # e.g. ALL on a dense cloud
+                print(f"{name:14s} {kind.value:12s} {task.n_points:7d}  skipped: {exc}", flush=True)
+                continue
             idx = float(np.mean([len(i) for i in result.contact_indices]))
             rows.append(dict(task=name, oracle=kind.value, points=task.n_points, success=ok,
                              outer_iterations=result.outer_iterations, index_points=idx, time_s=wall,
