@@ -497,6 +497,10 @@ class SQPSolver:
                 proxsuite.proxqp.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE,
                 proxsuite.proxqp.PROXQP_MAX_ITER_REACHED,
             ) or not np.all(np.isfinite(d)):
+                if qp_status == proxsuite.proxqp.PROXQP_PRIMAL_INFEASIBLE and np.all(np.isfinite(d)):
+                    # Even the elastic QP is infeasible: its hard rows (bounds, trust region,
+                    # start/goal) conflict at this iterate.
+                    return Status.INFEASIBLE, "elastic QP infeasible (bounds, trust region or start/goal)", it
                 return Status.NUMERICAL_FAILURE, f"QP failed with status {qp_status}", it
             # Backtracking on the l1 merit.
             t0 = time.perf_counter()
