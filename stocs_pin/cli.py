@@ -102,6 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     show = sub.add_parser("show", help="summarise a saved result")
     show.add_argument("result", type=Path, help="result file (.npz or .json, or their common stem)")
     show.set_defaults(func=_show)
+    sub.add_parser("bench", help="reproduce the paper's Table I / II (stocs-pin bench --help)", add_help=False)
     geo = sub.add_parser("geometry", help="load a mesh, sample its surface, print mass properties")
     geo.add_argument("mesh", type=Path, help="OBJ/STL/OFF/DAE file")
     geo.add_argument("--scale", type=float, default=1.0, help="uniform scale (default 1)")
@@ -113,6 +114,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "bench":
+        # The paper benchmark has its own options (see `stocs-pin bench --help`).
+        from .bench import bench_main
+
+        return bench_main(argv[1:])
     args = build_parser().parse_args(argv)
     level = logging.ERROR if args.quiet else (logging.INFO if args.verbose else logging.WARNING)
     logging.basicConfig(level=level, format="%(message)s")
