@@ -24,14 +24,17 @@ Steps live in the tangent space of R^3 x SO(3): ``x <- x + dx`` (world) and
 ``R <- R exp3(omega)`` (object frame). Derivatives of a body point ``p = x + R y`` are
 then ``dp/ddx = I`` and ``dp/domega = -R [y]_x``.
 
-**Contact frames are parameters.** The normal ``n = grad phi / |grad phi|`` and the pyramid
-edges ``d_k`` of each index point are evaluated from the SDF at the current iterate and held
-fixed while the constraints are linearised and line-searched; the SQP refreshes them at each
-iteration (:meth:`InnerMPCC.refresh_frames`). The Jacobians are exact for the problem with
-frozen frames (this is what the finite-difference tests check); the only neglected term is
-the curvature of the environment (the Hessian of phi) acting on friction directions, which
-vanishes on planes and is second order on smooth surfaces. ``phi`` itself and its gradient
-in the non-penetration row are always exact.
+**Contact frames.** The normal ``n = grad phi / |grad phi|`` and the pyramid edges ``d_k``
+of each index point are evaluated from the SDF at the iterate
+(:meth:`InnerMPCC.refresh_frames`). By default they are *parameters* of each
+linearisation, refreshed at every SQP iteration: the Jacobians are exact for the problem
+with frozen frames (what the default finite-difference tests check) and neglect only how
+friction directions turn with the point on curved environments. With
+``frame_derivatives=True`` they also include ``dn/dp = (I - n n^T) H / |grad phi|`` (``H``
+the SDF's Hessian) and ``dd_k/dp`` through the tangent basis, exact for the problem whose
+frames follow the points (tested by re-evaluating the frames at every perturbation). That
+model is nonsmooth on baked grids, whose interpolated gradient jumps between cells, so it
+is off by default.
 """
 
 from __future__ import annotations
@@ -72,6 +75,29 @@ def tangent_basis(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     t1 = np.cross(helper, n)
     t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
     return t1, np.cross(n, t1)
+
+
+def frame_derivatives(normals: np.ndarray, grad_norm: np.ndarray, hessian: np.ndarray,
+                      n_edges: int) -> tuple[np.ndarray, np.ndarray]:
+    """How the unit normal and the pyramid edges turn with the contact point.
+
+    With ``n = g / |g|``: ``dn/dp = (I - n n^T) H / |g|``; the edges follow through the
+    tangent basis of :func:`tangent_basis` (helper axis held fixed). Returns ``dn/dp``
+    (N, 3, 3) and ``dd_k/dp`` (N, k, 3, 3).
+    """
+    n = normals
+    eye = np.eye(3)
+    dn = (eye - n[:, :, None] * n[:, None, :]) @ hessian / grad_norm[:, None, None]
+    helper = np.zeros_like(n)
+    helper[np.arange(n.shape[0]), np.argmin(np.abs(n), axis=1)] = 1.0
+    u = np.cross(helper, n)
+    nu = np.linalg.norm(u, axis=1)
+    t1 = u / nu[:, None]
+    dt1 = (eye - t1[:, :, None] * t1[:, None, :]) / nu[:, None, None] @ skew(helper)
+    dt2 = -skew(t1) + skew(n) @ dt1
+    angles = 2.0 * np.pi * np.arange(n_edges) / n_edges
+    dd_dn = np.cos(angles)[None, :, None, None] * dt1[:, None] + np.sin(angles)[None, :, None, None] * dt2[:, None]
+    return dn, dd_dn @ dn[:, None]
 
 
 def pyramid_edges(normals: np.ndarray, n_edges: int) -> np.ndarray:
@@ -236,9 +262,15 @@ class InnerMPCC:
     Args:
         problem: the trajectory problem.
         index_points: list of T arrays (n_t, 3) of object-frame index points; ``n_t`` may be 0.
+        frame_derivatives: include how contact normals and friction edges turn with the
+            points in the Jacobians (exact for the problem whose frames follow the points).
+            Off by default: on baked grid SDFs the interpolated gradient jumps from cell to
+            cell, which makes that problem nonsmooth, and the SQP converges more reliably on
+            the frozen-frame model refreshed every iteration.
     """
 
-    def __init__(self, problem: TrajectoryProblem, index_points: list[np.ndarray]):
+    def __init__(self, problem: TrajectoryProblem, index_points: list[np.ndarray],
+                 frame_derivatives: bool = False):
         if len(index_points) != problem.n_steps:
             raise ValueError(
                 f"index_points must have one entry per time step ({problem.n_steps}), "
@@ -251,6 +283,7 @@ class InnerMPCC:
                 raise ValueError(f"index points at step {t} must be finite")
             pts.append(p)
         self.problem = problem
+        self.frame_derivatives = bool(frame_derivatives)
         self.index_points = pts
         self.layout = VariableLayout(
             [p.shape[0] for p in pts], problem.n_robot, problem.friction_edges, problem.sliding
@@ -267,6 +300,8 @@ class InnerMPCC:
         self.normals = np.zeros((self.layout.n_points, 3))
         self.normals[:, 2] = 1.0
         self.edges = pyramid_edges(self.normals, k)
+        self.dnormals = np.zeros((self.layout.n_points, 3, 3))
+        self.dedges = np.zeros((self.layout.n_points, k, 3, 3))
         self._scales()
 
     # ------------------------------------------------------------------ set-up
@@ -421,12 +456,19 @@ class InnerMPCC:
         """Re-evaluate each index point's contact normal and pyramid edges at ``it``."""
         if not self.layout.n_points:
             return
-        _, grad = self.problem.environment.evaluate(self.world_points(it))
+        env = self.problem.environment
+        world = self.world_points(it)
+        _, grad = env.evaluate(world)
         norm = np.linalg.norm(grad, axis=1, keepdims=True)
         bad = norm[:, 0] < 1e-12
         grad = np.where(bad[:, None], np.array([0.0, 0.0, 1.0]), grad / np.maximum(norm, 1e-12))
         self.normals = grad
         self.edges = pyramid_edges(grad, self.problem.friction_edges)
+        if self.frame_derivatives:
+            hess = env.hessian(world)
+            hess[bad] = 0.0
+            self.dnormals, self.dedges = frame_derivatives(grad, np.maximum(norm[:, 0], 1e-12), hess,
+                                                           self.problem.friction_edges)
 
     def reset_slacks(self, it: Iterate, which: np.ndarray) -> None:
         """Set the slacks of points ``which`` to their defining expressions, clipped at 0."""
@@ -581,6 +623,17 @@ class InnerMPCC:
                 Jeq.add(fr[L.point_step], pidx, np.swapaxes(dirs, 1, 2))
                 mdirs = np.cross(b_w[:, None, :], dirs)
                 Jeq.add(tr[L.point_step], pidx, np.swapaxes(mdirs, 1, 2))
+            if N and self.frame_derivatives:
+                # The contact frames turn with the points: dF/dp, chained through
+                # dp/ddx = I and dp/domega = -R [y]x.
+                dF_dp = z[L.point(L.LAM_N)][:, None, None] * self.dnormals + np.einsum(
+                    "nk,nkij->nij", z[L.point(L.LAM_F)], self.dedges)
+                dp_dom = -R @ skew(self.points)
+                Jeq.add(fr[L.point_step], L.step(DX)[L.point_step], dF_dp)
+                Jeq.add(fr[L.point_step], L.step(OMEGA)[L.point_step], dF_dp @ dp_dom)
+                dM_dp = skew(b_w) @ dF_dp
+                Jeq.add(tr[L.point_step], L.step(DX)[L.point_step], dM_dp)
+                Jeq.add(tr[L.point_step], L.step(OMEGA)[L.point_step], dM_dp @ dp_dom)
 
         # ---------------- backward Euler (6 per step t >= 1)
         if T > 1:
@@ -647,6 +700,12 @@ class InnerMPCC:
                     Jeq.add(rows_slip, L.step(ANG)[L.point_step], -np.cross(Ry[:, None, :], self.edges))
                     a_vec = np.einsum("nji,nkj->nki", R, np.cross(self.edges, w_p[:, None, :]))
                     Jeq.add(rows_slip, L.step(OMEGA)[L.point_step], np.cross(a_vec, self.points[:, None, :]))
+                if L.sliding and self.frame_derivatives:
+                    # Edges turning with the point: -(v_p . dd_k/dp) dp/d(dx, omega).
+                    v_p = v_t[L.point_step] + np.cross(w_p, Ry)
+                    dslip_dp = -np.einsum("nj,nkji->nki", v_p, self.dedges)
+                    Jeq.add(rows_slip, L.step(DX)[L.point_step], dslip_dp)
+                    Jeq.add(rows_slip, L.step(OMEGA)[L.point_step], dslip_dp @ (-R @ skew(self.points)))
 
         n_eq = row
         # ---------------- inequalities

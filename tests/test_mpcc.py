@@ -45,17 +45,25 @@ def random_iterate(mpcc, rng):
 @pytest.mark.parametrize("env", [HalfSpace(), Ball([0.0, 0.0, -1.0], 1.0)], ids=["plane", "ball"])
 @pytest.mark.parametrize("sliding", [True, False])
 @pytest.mark.parametrize("quasi_dynamic", [True, False])
-def test_jacobians_match_central_differences(env, sliding, quasi_dynamic):
-    """Every equality and inequality row, with frames frozen (see mpcc module docstring)."""
+@pytest.mark.parametrize("frame_derivatives", [False, True], ids=["frozen-frames", "moving-frames"])
+def test_jacobians_match_central_differences(env, sliding, quasi_dynamic, frame_derivatives):
+    """Every equality and inequality row. Frozen frames: the frames are parameters of the
+    linearisation; moving frames: they are re-evaluated at every perturbation."""
     rng = np.random.default_rng(7)
     pb = random_problem(env, rng, sliding, quasi_dynamic)
-    mpcc = InnerMPCC(pb, [rng.normal(size=(n, 3)) * 0.05 for n in (2, 0, 3, 1)])
+    mpcc = InnerMPCC(pb, [rng.normal(size=(n, 3)) * 0.05 for n in (2, 0, 3, 1)],
+                     frame_derivatives=frame_derivatives)
     it = random_iterate(mpcc, rng)
     eps = 1e-3
     _, J_eq, _, J_in, _, _ = mpcc.linearize(it, eps)
 
     def rows(step, which):
-        return mpcc.evaluate(mpcc.retract(it, step, 1.0), eps)[which]
+        moved = mpcc.retract(it, step, 1.0)
+        if frame_derivatives:
+            mpcc.refresh_frames(moved)
+        out = mpcc.evaluate(moved, eps)[which]
+        mpcc.refresh_frames(it)
+        return out
 
     n = mpcc.layout.size
     assert relative_error(J_eq.toarray(), central_jacobian(lambda d: rows(d, 0), n)) <= 1e-6

@@ -179,6 +179,8 @@ class GridSDF(SignedDistanceField):
         self._flat = vals.reshape(-1)
         self.origin = origin
         self.resolution = h
+        # Differences well inside one cell: the interpolant's gradient jumps across cells.
+        self.hessian_step = 1e-3 * h
         self.shape = tuple(int(n) for n in vals.shape)
         self.upper = origin + h * (np.array(self.shape) - 1)
         self._strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], dtype=np.intp)

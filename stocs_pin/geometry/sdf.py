@@ -117,6 +117,24 @@ class SignedDistanceField(abc.ABC):
     def __call__(self, points: np.ndarray) -> np.ndarray:
         return self.distance(points)
 
+    #: Step of the central differences in :meth:`hessian`, m.
+    hessian_step: float = 1e-6
+
+    def hessian(self, points: np.ndarray) -> np.ndarray:
+        """``d(grad phi)/dp`` for world points (n, 3): (n, 3, 3), symmetrised.
+
+        Central differences of the analytic gradient (three vectorised pairs of
+        evaluations); the solver uses it for how contact normals turn with the pose.
+        Subclasses with a closed form override it.
+        """
+        p = as_points(points)
+        H = np.empty((p.shape[0], 3, 3))
+        for axis in range(3):  # three axes, each vectorised over all points
+            e = np.zeros(3)
+            e[axis] = self.hessian_step
+            H[:, :, axis] = (self.evaluate(p + e)[1] - self.evaluate(p - e)[1]) / (2 * self.hessian_step)
+        return 0.5 * (H + np.swapaxes(H, 1, 2))
+
     @property
     def lipschitz(self) -> float:
         """An upper bound on ``|grad phi|`` (1 for exact SDFs); used for exact pruning.
@@ -153,6 +171,9 @@ class HalfSpace(SignedDistanceField):
 
     def distance(self, points):
         return as_points(points) @ self.normal - self.offset
+
+    def hessian(self, points):
+        return np.zeros((as_points(points).shape[0], 3, 3))
 
     def __repr__(self) -> str:
         return f"HalfSpace(normal={self.normal.tolist()}, offset={self.offset})"
