@@ -17,7 +17,8 @@ complementarity_threshold * (1 + 1e-3))``.
 Output in ``--out`` (written atomically): ``table2.csv``, ``table1.csv`` (one row per task
 and oracle, ``success`` true/false), ``tables.md``, ``fig4_index_points.png``,
 ``fig4_time.png``, ``results/<task>_<oracle>.{npz,json}`` (``StocsResult.save``) and
-``logs/<task>_<oracle>.log`` (one line per outer iteration; per SQP iteration with -vv).
+``logs/<task>_<oracle>.log`` (one line per outer iteration; per SQP iteration with -vv)
+and ``runs.jsonl`` (one line per finished run; ``--resume`` reuses them).
 The Markdown tables are printed at the end.
 
 ``--time-limit SECONDS`` (default none) runs every solve in its own forked process and
@@ -44,6 +45,7 @@ import argparse
 import csv
 import datetime as _dt
 import io
+import json
 import logging
 import math
 import multiprocessing
@@ -51,13 +53,13 @@ import os
 import platform
 import re
 import sys
-import tempfile
 import time
 import traceback
 from pathlib import Path
 
 import numpy as np
 
+from .fileio import atomic_write
 from .oracle import OracleKind
 from .paper import (
     DEFAULT_MODELS_DIR,
@@ -488,27 +490,14 @@ def plot_fig4(runs: list[dict], kinds: list[OracleKind], task_order: list[str],
         if solved:
             ax.legend(fontsize=8)
         fig.tight_layout()
-        _atomic_write(out_dir / fname, lambda f, fig=fig: fig.savefig(f, format="png", dpi=120))
+        atomic_write(out_dir / fname, lambda f, fig=fig: fig.savefig(f, format="png", dpi=120))
         plt.close(fig)
     return solved
 
 
 # =========================================================================== files
-def _atomic_write(path: Path, writer) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            writer(f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _write_text(path: Path, text: str) -> None:
-    _atomic_write(path, lambda f: f.write(text.encode()))
+    atomic_write(path, lambda f: f.write(text.encode()))
 
 
 def _csv_value(value):
@@ -528,6 +517,33 @@ def _write_csv(path: Path, rows: list[dict], columns: list[str]) -> None:
     for r in rows:
         writer.writerow([_csv_value(r.get(c)) for c in columns])
     _write_text(path, buf.getvalue())
+
+
+RUNS_JOURNAL = "runs.jsonl"
+
+
+def _reusable_rows(journal: Path, time_limit: float | None) -> dict:
+    """Rows of a previous run's journal that ``--resume`` may reuse, by (task, oracle).
+
+    A finished run is reused if it fits the current time limit; a run stopped by a time
+    limit only if that limit equals the current one.
+    """
+    out = {}
+    if not journal.is_file():
+        return out
+    for line in journal.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        limit = row.get("time_limit_s")
+        if row.get("status") == "time_limit":
+            ok = limit == time_limit
+        else:
+            ok = time_limit is None or float(row.get("time_s") or 0.0) <= time_limit
+        if ok:
+            out[(row["task"], row["oracle"])] = row
+    return out
 
 
 def _git_commit() -> str:
@@ -568,6 +584,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="wall-clock limit per solve (each solve then runs in its own "
                              "process, stopped at the limit and recorded as a failure); "
                              "default: none")
+    parser.add_argument("--resume", action="store_true",
+                        help=f"reuse the runs already recorded in OUT/{RUNS_JOURNAL} (same task "
+                             "and oracle; compatible time limit) instead of solving them again")
     parser.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE,
                         help=f"reference implementation times (default {DEFAULT_REFERENCE})")
     parser.add_argument("--cache-dir", type=Path, default=None,
@@ -648,11 +667,24 @@ def bench_main(argv=None) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     jobs = [(name, kind.value, str(out_dir), args.verbose) for name in ptasks for kind in kinds]
     runs: list[dict] = []
+    journal = out_dir / RUNS_JOURNAL
+    if args.resume:
+        previous = _reusable_rows(journal, args.time_limit)
+        reused = [previous[(j[0], j[1])] for j in jobs if (j[0], j[1]) in previous]
+        jobs = [j for j in jobs if (j[0], j[1]) not in previous]
+        runs.extend(reused)
+        say(f"--resume: {len(reused)} runs reused from {journal}, {len(jobs)} to run", "")
+    elif journal.exists():
+        journal.unlink()
+    n_total = len(runs) + len(jobs)
 
     def report(row):
+        row["time_limit_s"] = args.time_limit
         runs.append(row)
+        with journal.open("a") as f:  # one JSON line per finished run (for --resume)
+            f.write(json.dumps({k: v for k, v in row.items() if k != "traceback"}) + "\n")
         ok = "ok  " if row["success"] else "FAIL"
-        say(f"[{len(runs):3d}/{len(jobs)}] {row['task']:15s} {row['oracle']:12s} {ok} "
+        say(f"[{len(runs):3d}/{n_total}] {row['task']:15s} {row['oracle']:12s} {ok} "
             f"outer {row.get('outer_iterations', 0):2d}  idx/step "
             f"{_fmt(row.get('avg_index_points'), '6.2f'):>6s}  QPs {row.get('qps', 0):4d}  "
             f"{row['time_s']:8.2f} s  {row['status']}: {row['message']}")
@@ -675,6 +707,7 @@ def bench_main(argv=None) -> int:
         _TASKS.clear()
     wall = time.perf_counter() - t_run
     order = {(n, k.value): i for i, (n, k) in enumerate((n, k) for n in ptasks for k in kinds)}
+    runs = [r for r in runs if (r["task"], r["oracle"]) in order]
     runs.sort(key=lambda r: order[(r["task"], r["oracle"])])
 
     # ---------------------------------------------------------------- outputs
@@ -685,7 +718,9 @@ def bench_main(argv=None) -> int:
         "",
         f"Run {_dt.datetime.now().isoformat(timespec='seconds')} on {platform.node()} "
         f"({os.cpu_count()} cores, Python {platform.python_version()}), {args.jobs} worker "
-        f"process(es), {len(jobs)} solves in {wall:.1f} s wall. Models: "
+        f"process(es), {len(jobs)} solves in {wall:.1f} s wall"
+        f"{f' ({len(runs) - len(jobs)} more reused with --resume)' if len(runs) > len(jobs) else ''}"
+        f". Models: "
         f"{Path(models).resolve()}. Code: {commit}.",
         "",
     ]

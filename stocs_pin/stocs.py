@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from .fileio import atomic_write
 from .mpcc import InnerMPCC, Iterate
 from .oracle import ClosestPoints, OracleOptions, select
 from .problem import TrajectoryProblem
@@ -165,8 +165,8 @@ class StocsResult:
         arrays.update(_pack("index_history", flat_hist))
         arrays["index_history_steps"] = np.array([len(o) for o in self.index_history], dtype=np.int64)
         npz_path, json_path = base.with_suffix(".npz"), base.with_suffix(".json")
-        _atomic_write(npz_path, lambda f: np.savez(f, **arrays))
-        _atomic_write(json_path, lambda f: f.write(json.dumps(self.summary(), indent=2).encode()))
+        atomic_write(npz_path, lambda f: np.savez(f, **arrays))
+        atomic_write(json_path, lambda f: f.write(json.dumps(self.summary(), indent=2).encode()))
         return npz_path, json_path
 
     @classmethod
@@ -226,18 +226,6 @@ def _unpack(name: str, d: dict) -> list[np.ndarray]:
     flat, lengths = d[f"{name}_flat"], d[f"{name}_lengths"]
     ends = np.cumsum(lengths)
     return [flat[e - n : e] for n, e in zip(lengths, ends)]
-
-
-def _atomic_write(path: Path, writer) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            writer(f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def stocs_options_for(task, kind=None, **overrides) -> StocsOptions:

@@ -78,7 +78,6 @@ import dataclasses
 import hashlib
 import itertools
 import os
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass
@@ -87,6 +86,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..fileio import atomic_write
 from .sdf import SignedDistanceField, as_points
 
 __all__ = [
@@ -1181,15 +1181,4 @@ def _read_cache(path: Path, key: str) -> GridSDF | None:
 
 def _atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """np.savez to a temporary file in the same folder, then os.replace (atomic on POSIX)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            np.savez(handle, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    atomic_write(path, lambda handle: np.savez(handle, **arrays))
