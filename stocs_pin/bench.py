@@ -207,16 +207,24 @@ def _child(job, conn) -> None:
 
 
 def _failed_row(job, status: str, message: str, seconds: float) -> dict:
+    """The row of a run that returned nothing (stopped or crashed); its progress so far
+    (outer iterations, index points) is read back from its log."""
     name, kind_value, out_dir, _ = job
     p = _TASKS[name]
+    iterations = _iterations_from_log(_log_path(out_dir, name, OracleKind(kind_value)))
     return {
         "task": name, "oracle": kind_value, "environment": p.display_environment,
         "object": p.display_object, "paper_task": p.paper.task if p.paper else p.kind,
         "stand_in": p.stand_in, "points": p.n_points, "paper_points": p.paper_points,
         "success": False, "solver_success": False, "physics_pass": False, "status": status,
-        "message": message, "time_s": seconds, "outer_iterations": 0, "qps": 0,
-        "iterations": _iterations_from_log(_log_path(out_dir, name, OracleKind(kind_value))),
-        "result": "",
+        "message": message + (f" after {len(iterations)} completed outer iterations"
+                              if iterations else ""),
+        "time_s": seconds, "outer_iterations": len(iterations),
+        "avg_index_points": iterations[-1]["index_points"] if iterations else None,
+        "qps": sum(it["sqp_iterations"] for it in iterations),
+        "penetration_m": iterations[-1]["penetration"] if iterations else None,
+        "complementarity": iterations[-1]["complementarity"] if iterations else None,
+        "iterations": iterations, "result": "",
     }  # fmt: skip
 
 
@@ -765,6 +773,9 @@ def bench_main(argv=None) -> int:
         "(as the reference times do). Solver settings are the defaults of "
         "`stocs_options_for(task, oracle, max_outer_iterations=outer_iterations_max)` for every "
         "task (no per-task tuning).",
+        "- Runs stopped by the time limit report the outer iterations, index points, "
+        "penetration and complementarity of their last completed outer iteration (from their "
+        "log, the solver's own figures); no result file is saved for them.",
         ("- Wall-clock limit per solve: " + (f"{args.time_limit:g} s (a solve still running "
          "then is stopped and counted as a failure, status time_limit)" if args.time_limit
          else "none") + "."),

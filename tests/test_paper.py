@@ -338,3 +338,11 @@ def test_table1_outputs_on_tiny_task(tiny_dir, tmp_path):
     assert code == (0 if rows[1]["success"] == "true" else 1)
     t1 = (out / "tables.md").read_text()
     assert "Success rate (paper)" in t1 and "0.75" in t1
+    # --resume reuses the recorded runs (no solve) and reproduces the same rows.
+    journal = (out / "runs.jsonl").read_text().splitlines()
+    assert len(journal) == 2
+    assert bench_main(["--models", str(tiny_dir), "--out", str(out), "--table", "both",
+                       "--oracles", "MVO,TAMVO+SD+TS", "--resume", "-q"]) == code  # fmt: skip
+    again = list(csv.DictReader((out / "table1.csv").open()))
+    assert again == rows
+    assert "2 more reused with --resume" in (out / "tables.md").read_text()
