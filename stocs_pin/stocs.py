@@ -25,7 +25,7 @@ from .fileio import atomic_write
 from .mpcc import InnerMPCC, Iterate
 from .oracle import ClosestPoints, OracleOptions, select
 from .problem import TrajectoryProblem
-from .sqp import SQPOptions, SQPSolver, Status
+from .sqp import SQPOptions, SQPSolver, Status, residuals
 
 log = logging.getLogger(__name__)
 
@@ -317,8 +317,6 @@ def _result(problem, mpcc: InnerMPCC, it: Iterate, index_sets, history, logs, cl
             message, elapsed, cloud) -> StocsResult:
     L = mpcc.layout
     mpcc.refresh_frames(it)
-    from .sqp import residuals
-
     res = residuals(mpcc, it, 0.0)
     pose_array = np.array([pin.SE3ToXYZQUAT(pin.SE3(R, x)) for R, x in zip(it.rotations, it.positions)])
     twists = np.concatenate([it.values[L.step(6)], it.values[L.step(9)]], axis=1)
