@@ -421,8 +421,9 @@ class InnerMPCC:
     def transfer(self, old: InnerMPCC, it: Iterate) -> Iterate:
         """Map an iterate of ``old`` (a subset index set, extended by appending) to this one.
 
-        Existing variables keep their values; forces of new points start at zero and their
-        slacks are set consistently with the current poses.
+        Existing variables keep their values. New points start with zero force, except at a
+        step that had no point before: there the new points share the weight ``m g``
+        equally as normal force. Slacks are set consistently with the current poses.
         """
         L, Lo = self.layout, old.layout
         if L.n_steps != Lo.n_steps or np.any(L.points_per_step < Lo.points_per_step):
@@ -443,6 +444,15 @@ class InnerMPCC:
             rng = np.arange(Lo.point_size)
             new.values[L.point_base[mapped][:, None] + rng] = it.values[Lo.point_base[:, None] + rng]
         fresh = np.setdiff1d(np.arange(L.n_points), mapped)
+        # At a step without any contact force yet, the fresh points share the weight. With
+        # lambda = 0 and a gap phi > 0, the linearised complementarity lambda phi <= eps
+        # would forbid both closing the gap and raising the force, and the first QPs of a
+        # solve would be infeasible linearisations.
+        bare = np.bincount(Lo.point_step, minlength=L.n_steps) == 0 if Lo.n_points else np.ones(L.n_steps, bool)
+        bare_fresh = fresh[bare[L.point_step[fresh]]]
+        if len(bare_fresh):
+            count = np.bincount(L.point_step[bare_fresh], minlength=L.n_steps)
+            new.values[L.point(L.LAM_N)[bare_fresh]] = self.force_scale / count[L.point_step[bare_fresh]]
         self.refresh_frames(new)
         self.reset_slacks(new, fresh)
         return new

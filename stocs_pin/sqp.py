@@ -98,6 +98,11 @@ class ScholtesOptions:
         return out
 
 
+#: After an elastic QP, the next iteration tries the plain QP again when the elastic
+#: variables are below this fraction of the scaled violation.
+ELASTIC_RETRY_RATIO = 0.1
+
+
 @dataclass(frozen=True)
 class QPOptions:
     """Settings forwarded to ``proxsuite.proxqp.sparse.QP``.
@@ -105,20 +110,22 @@ class QPOptions:
     Attributes:
         eps_abs: absolute primal/dual tolerance. Default 1e-9.
         eps_rel: relative tolerance. Default 0.
-        max_iter: proxsuite iteration cap of the plain QP; a feasible linearisation needs
-            a few tens to ~200, and proxsuite spends the whole cap before it calls a QP
-            infeasible, so the cap is also the price of detecting infeasibility. Default 400.
+        max_iter: proxsuite (outer) iteration cap of the plain QP. Feasible linearisations
+            need up to ~40; an infeasible one often runs to the cap before proxsuite calls
+            it infeasible, so the cap is the price of detecting infeasibility, and an
+            unsolved plain QP falls back to the elastic one. Default 60.
         max_iter_elastic: cap of the elastic re-solve. Default 2000.
-        eps_primal_infeasibility: proxsuite's primal infeasibility test threshold; a loose
-            value ends a hopeless plain QP early (a false alarm only costs an elastic
-            re-solve, never a wrong step). Default 1e-2.
+        eps_primal_infeasibility: proxsuite's primal infeasibility test threshold. A loose
+            value (1e-2) ends hopeless plain QPs early but also calls feasible, badly
+            conditioned linearisations infeasible; the elastic step that then replaces the
+            Newton step is biased and makes the SQP converge only linearly. Default 1e-6.
     """
 
     eps_abs: float = 1e-9
     eps_rel: float = 0.0
-    max_iter: int = 400
+    max_iter: int = 60
     max_iter_elastic: int = 2000
-    eps_primal_infeasibility: float = 1e-2
+    eps_primal_infeasibility: float = 1e-6
 
     def __post_init__(self):
         if not self.eps_abs > 0 or self.eps_rel < 0:
@@ -484,7 +491,11 @@ class SQPSolver:
                 # Proving a QP infeasible costs proxsuite its whole iteration cap, so stay
                 # elastic while the elastic variables are still needed.
                 e = np.asarray(results.x)[n:]
-                go_elastic = bool(e.size) and float(np.max(np.abs(e))) > opts.tolerance
+                # Stay elastic only while the elastic variables carry a real part of the
+                # violation; once the linearisation is nearly consistent, the plain QP's
+                # (Newton) step is the one that converges fast.
+                e_max = float(np.max(np.abs(e))) if e.size else 0.0
+                go_elastic = e_max > max(opts.tolerance, ELASTIC_RETRY_RATIO * viol0)
             else:
                 go_elastic = False
             timings.qp += qp_time

@@ -86,7 +86,7 @@ def test_layout_is_a_partition_and_banded():
     assert np.all(L.point_base + L.point_size <= ends[L.point_step])
 
 
-def test_transfer_keeps_values_and_zeroes_new_forces():
+def test_transfer_keeps_values_and_loads_only_bare_steps():
     rng = np.random.default_rng(1)
     pb = random_problem(HalfSpace(), rng)
     old_pts = [rng.normal(size=(n, 3)) * 0.05 for n in (1, 0, 2, 1)]
@@ -105,8 +105,15 @@ def test_transfer_keeps_values_and_zeroes_new_forces():
             it.values[Lo.point(np.arange(Lo.point_size))[sel_o]],
         )
         fresh = sel_n[no:]
-        assert np.all(moved.values[Ln.point(Ln.LAM_N)[fresh]] == 0)
+        lam_n = moved.values[Ln.point(Ln.LAM_N)[fresh]]
+        if no:  # a step that already carries force: new points start unloaded
+            assert np.all(lam_n == 0)
+        elif len(fresh):  # a bare step: the new points share the weight
+            np.testing.assert_allclose(lam_n.sum(), pb.weight, rtol=1e-12)
+            np.testing.assert_allclose(lam_n, lam_n[0])
         assert np.all(moved.values[Ln.point(Ln.LAM_F)[fresh]] == 0)
+        # slacks consistent: cone slack = mu lambda_n for unloaded friction
+        np.testing.assert_allclose(moved.values[Ln.point(Ln.S_CONE)[fresh]], pb.friction * lam_n, atol=1e-12)
     np.testing.assert_array_equal(moved.values[Ln.robot()], it.values[Lo.robot()])
     with pytest.raises(ValueError, match="only grow"):
         old.transfer(new, moved)
