@@ -153,6 +153,11 @@ class SQPOptions:
             steps change forces before motion. Default 1e2.
         line_search_steps: backtracking halvings before giving up. Default 12.
         armijo: sufficient-decrease fraction of the l1 merit. Default 1e-4.
+        stall_window, stall_decrease: stop a stage as locally infeasible when its
+            linearisations are infeasible (elastic QPs) and the l1 merit fell by less than
+            the fraction ``stall_decrease`` over the last ``stall_window`` QPs: the index
+            set cannot be made feasible here, and the QPs are better spent after the
+            oracle has grown it. Defaults 4 and 0.02.
         verbose: log one table row per iteration at INFO level.
         scholtes: the relaxation schedule.
         qp: proxsuite settings.
@@ -167,6 +172,8 @@ class SQPOptions:
     motion_weight: float = 1e2
     line_search_steps: int = 12
     armijo: float = 1e-4
+    stall_window: int = 4
+    stall_decrease: float = 0.02
     verbose: bool = False
     scholtes: ScholtesOptions = field(default_factory=ScholtesOptions)
     qp: QPOptions = field(default_factory=QPOptions)
@@ -181,6 +188,10 @@ class SQPOptions:
             raise ValueError(f"line_search_steps must be >= 1, got {self.line_search_steps}")
         if not 0 < self.armijo < 1:
             raise ValueError(f"armijo must be in (0, 1), got {self.armijo}")
+        if self.stall_window < 1:
+            raise ValueError(f"stall_window must be >= 1, got {self.stall_window}")
+        if not 0 <= self.stall_decrease < 1:
+            raise ValueError(f"stall_decrease must be in [0, 1), got {self.stall_decrease}")
 
 
 @dataclass
@@ -448,6 +459,8 @@ class SQPSolver:
         n = mpcc.layout.size
         used_here = 0
         go_elastic = False
+        merits: list[float] = []  # l1 merit before each QP of this stage
+        elastic_run = 0  # consecutive elastic QPs
         while True:
             t0 = time.perf_counter()
             mpcc.refresh_frames(it)
@@ -459,6 +472,11 @@ class SQPSolver:
                 return Status.CONVERGED, "", it
             if run.used >= run.budget or (limit is not None and used_here >= limit):
                 return Status.ITERATION_LIMIT, f"QP budget of {run.budget} used", it
+            merits.append(merit0)
+            w = opts.stall_window
+            if elastic_run >= w and merit0 > (1.0 - opts.stall_decrease) * merits[-1 - w]:
+                return Status.INFEASIBLE, (f"stalled: {w} infeasible linearisations reduced the violation by less "
+                                           f"than {opts.stall_decrease:.0%}"), it
             t0 = time.perf_counter()
             ceq, Jeq, cin, Jin, lo, hi = mpcc.linearize(it, eps)
             es, ins = mpcc.row_scales()
@@ -498,6 +516,7 @@ class SQPSolver:
                 go_elastic = e_max > max(opts.tolerance, ELASTIC_RETRY_RATIO * viol0)
             else:
                 go_elastic = False
+            elastic_run = elastic_run + 1 if qp_mode == "elastic" else 0
             timings.qp += qp_time
             run.used += 1
             used_here += 1

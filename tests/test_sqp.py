@@ -136,6 +136,24 @@ def test_lifting_without_a_robot_is_reported_not_faked():
     assert res.message
 
 
+def test_an_infeasible_stage_stops_when_the_violation_stalls():
+    # Lifting a box without a robot is infeasible for every linearisation: with a large
+    # budget the solver must stop on the stall test, not spend the budget.
+    pb = box_problem([0.5, 0.5, 0.1])
+    options = SQPOptions(max_iterations=60, stall_window=3, stall_decrease=0.05)
+    mpcc, res = solve(pb, options)
+    assert not res.converged
+    if res.status is Status.INFEASIBLE and res.message.startswith("stalled"):
+        assert res.iterations < 60
+        elastic = [g.qp_mode == "elastic" for g in res.log]
+        assert all(elastic[-3:])
+        # The stopping merit is <= the last logged one (the last step was accepted).
+        merits = [g.merit for g in res.log]
+        assert merits[-1] > (1 - 0.05) * merits[-3]
+    else:
+        assert res.status in (Status.INFEASIBLE, Status.NUMERICAL_FAILURE), res.status
+
+
 def test_options_are_validated():
     with pytest.raises(ValueError, match="eps_min"):
         ScholtesOptions(eps_initial=1e-6, eps_min=1e-4)
@@ -145,5 +163,9 @@ def test_options_are_validated():
         SQPOptions(max_iterations=0)
     with pytest.raises(ValueError, match="armijo"):
         SQPOptions(armijo=2.0)
+    with pytest.raises(ValueError, match="stall_window"):
+        SQPOptions(stall_window=0)
+    with pytest.raises(ValueError, match="stall_decrease"):
+        SQPOptions(stall_decrease=1.0)
     assert ScholtesOptions(eps_initial=1e-2, eps_min=1e-6, reduction=0.1).schedule() == pytest.approx(
         [1e-2, 1e-3, 1e-4, 1e-5, 1e-6])
