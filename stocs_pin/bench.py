@@ -758,7 +758,8 @@ def bench_main(argv=None) -> int:
         "- † stand-in object (mesh not available): see the mapping below.",
         "- Success = `result.success` and `verify.check(...).passes(problem, complementarity="
         "complementarity_threshold * (1 + 1e-3))` (independent physics check: whole-cloud "
-        "penetration <= 1 mm, balance <= 1e-6, friction cones, start/goal within relaxation).",
+        "penetration <= 1 mm, balance <= 1e-6 N and N m, friction cones within 1e-6 N, start/goal "
+        "within relaxation).",
         "- Mass properties: centre of mass and inertia computed from each mesh with the file's "
         "mass; the file's inertia values are placeholders (SOURCES.md).",
         "- Point counts: ours are sampled with `sample_surface` (n = round(area / resolution^2)) "

@@ -100,7 +100,7 @@ class ScholtesOptions:
 
 #: After an elastic QP, the next iteration tries the plain QP again when the elastic
 #: variables are below this fraction of the scaled violation.
-ELASTIC_RETRY_RATIO = 0.1
+ELASTIC_RETRY_RATIO = 0.5
 
 
 @dataclass(frozen=True)
@@ -461,6 +461,7 @@ class SQPSolver:
         go_elastic = False
         merits: list[float] = []  # l1 merit before each QP of this stage
         elastic_run = 0  # consecutive elastic QPs
+        retry_wait, retry_backoff = 0, 1  # elastic QPs to wait before the next plain attempt
         while True:
             t0 = time.perf_counter()
             mpcc.refresh_frames(it)
@@ -490,8 +491,14 @@ class SQPSolver:
             if not (np.all(np.isfinite(A.data)) and np.all(np.isfinite(C.data)) and np.all(np.isfinite(b))):
                 return Status.NUMERICAL_FAILURE, "non-finite Jacobian", it
             qp_time, solved = 0.0, False
-            if not go_elastic:
+            tried_plain = not go_elastic
+            if tried_plain:
                 results, qp_time, solved = self._solve_qp(sp.diags(weights).tocsc(), A, b, C, l_all, u_all)
+                if solved:
+                    retry_backoff = 1
+                elif elastic_run:
+                    # A failed retry during an elastic run: wait twice as long next time.
+                    retry_wait, retry_backoff = retry_backoff, 2 * retry_backoff
             qp_mode = "plain"
             if not solved and not elastic:
                 run.used += 1
@@ -506,14 +513,15 @@ class SQPSolver:
                 H, A, C = _elastic(weights, A, C, n_comp, opts.elastic_weight)
                 results, more, _ = self._solve_qp(H, A, b, C, l_all, u_all, last_resort=True)
                 qp_time += more
-                # Proving a QP infeasible costs proxsuite its whole iteration cap, so stay
-                # elastic while the elastic variables are still needed.
+                # The quadratic penalty leaves part of the violation in e even when the
+                # linearisation is consistent, so elastic steps converge only linearly:
+                # try the plain (Newton) QP again once e carries less than half of the
+                # violation. Proving a QP infeasible costs proxsuite its iteration cap, so
+                # failed retries back off exponentially.
                 e = np.asarray(results.x)[n:]
-                # Stay elastic only while the elastic variables carry a real part of the
-                # violation; once the linearisation is nearly consistent, the plain QP's
-                # (Newton) step is the one that converges fast.
                 e_max = float(np.max(np.abs(e))) if e.size else 0.0
-                go_elastic = e_max > max(opts.tolerance, ELASTIC_RETRY_RATIO * viol0)
+                retry_wait = max(0, retry_wait - (0 if tried_plain else 1))
+                go_elastic = retry_wait > 0 or e_max > max(opts.tolerance, ELASTIC_RETRY_RATIO * viol0)
             else:
                 go_elastic = False
             elastic_run = elastic_run + 1 if qp_mode == "elastic" else 0

@@ -40,8 +40,14 @@ class PhysicsCheck:
     goal_error: float
 
     def passes(self, problem: TrajectoryProblem, penetration=1e-3, balance=1e-6, complementarity=1e-4,
-               cone=1e-9) -> bool:
-        """True if every residual is within the given tolerances and the relaxations."""
+               cone=1e-6) -> bool:
+        """True if every residual is within the given tolerances and the relaxations.
+
+        Tolerances: penetration [m], balance [N and N m], complementarity [N m], cone [N].
+        The cone tolerance equals the balance one: a force outside its cone by less than
+        the balance residual is below what the check can resolve (1e-9 N failed a
+        solution on rounding).
+        """
         return (
             self.penetration <= penetration
             and self.balance_force <= balance

@@ -128,6 +128,25 @@ def test_box_push_slides_with_friction_on_the_cone_opposing_motion():
     assert np.all(cosine <= -0.99)
 
 
+def test_elastic_mode_is_left_and_convergence_is_fast_at_the_end():
+    # The box starts 2 cm above the plane with zero forces: the first linearisations are
+    # infeasible and need elastic QPs. Regression: the elastic step used to stick for the
+    # whole solve and its quadratic penalty gave linear convergence (~7x per QP here).
+    start = pin.SE3(np.eye(3), np.array([0.5, 0.5, 0.02]))
+    goal = pin.SE3(np.eye(3), np.array([0.5, 0.7, 0.0]))
+    pb = TrajectoryProblem(HalfSpace(), BODY, PUSHER, start, goal, n_steps=11, bounds=UNIT_BOX,
+                           start_tolerance=0.03)
+    mpcc, res = solve(pb)
+    assert res.status is Status.CONVERGED, res.message
+    modes = [g.qp_mode for g in res.log]
+    assert "elastic" in modes
+    assert modes[-3:] == ["plain"] * 3
+    viol = [g.violation for g in res.log[-3:]]
+    assert viol[1] <= 0.1 * viol[0] and viol[2] <= 0.1 * viol[1]
+    f_res, m_res, _ = physics_residuals(mpcc, res.iterate)
+    assert f_res <= 1e-6 and m_res <= 1e-6
+
+
 def test_lifting_without_a_robot_is_reported_not_faked():
     pb = box_problem([0.5, 0.5, 0.1])
     mpcc, res = solve(pb, SQPOptions(max_iterations=8))
