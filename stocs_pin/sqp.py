@@ -12,9 +12,17 @@ objective is zero), so the positive-definite Hessian model ``W = rho diag(1/s_i^
 proximal term on the variables' typical magnitudes ``s_i``: each QP returns the smallest
 scaled step that satisfies the linearisation, a Gauss-Newton step on feasibility. Steps
 are globalised by backtracking on the l1 norm of the scaled constraint violation (the l1
-merit with zero objective). When a linearisation is infeasible, proxsuite's
-closest-feasible mode (``primal_infeasibility_solving``) gives the elastic step that
-minimises the linearised violation, as SNOPT's elastic mode does.
+merit with zero objective).
+
+When a linearisation is infeasible (proxsuite says so, or reaches its iteration cap), the
+QP is re-solved in elastic form, as SNOPT's elastic mode does: free elastic variables on
+the equality and complementarity rows with a large quadratic penalty; proxsuite's
+closest-feasible mode is the last resort. The quadratic penalty leaves part of the
+violation in the elastic variables even when the linearisation is consistent, so elastic
+steps converge only linearly; the plain (Newton) QP is tried again as soon as the elastic
+variables carry less than half of the violation (with exponential back-off after failed
+retries). A stage whose elastic QPs stop reducing the merit is stopped as locally
+infeasible, so that the STOCS loop can grow the index set instead.
 
 Complementarity ``0 <= a _|_ b >= 0`` is relaxed to ``a b <= eps`` (Scholtes) and eps is
 driven down a geometric schedule to ``eps_min``, each stage warm-started from the last.
