@@ -127,6 +127,10 @@ class QPOptions:
             value (1e-2) ends hopeless plain QPs early but also calls feasible, badly
             conditioned linearisations infeasible; the elastic step that then replaces the
             Newton step is biased and makes the SQP converge only linearly. Default 1e-6.
+        iterative_refinement: proxsuite's ``nb_iterative_refinement`` (its default is
+            10). One step reaches the same tolerance with the same iterations on our QPs
+            and saves 12-20% of the solve time (sofa_pillow 9.3-10.2 s -> 8.0-8.3 s).
+            Default 1.
     """
 
     eps_abs: float = 1e-9
@@ -134,10 +138,13 @@ class QPOptions:
     max_iter: int = 60
     max_iter_elastic: int = 2000
     eps_primal_infeasibility: float = 1e-6
+    iterative_refinement: int = 1
 
     def __post_init__(self):
         if not self.eps_abs > 0 or self.eps_rel < 0:
             raise ValueError(f"QP tolerances must be positive, got eps_abs={self.eps_abs}, eps_rel={self.eps_rel}")
+        if self.iterative_refinement < 1:
+            raise ValueError(f"iterative_refinement must be >= 1, got {self.iterative_refinement}")
         if self.max_iter < 1 or self.max_iter_elastic < 1:
             raise ValueError(f"max_iter and max_iter_elastic must be >= 1, got {self.max_iter}, {self.max_iter_elastic}")
 
@@ -356,6 +363,7 @@ class SQPSolver:
             qp.settings.eps_rel = opts.eps_rel
             qp.settings.max_iter = opts.max_iter_elastic if last_resort else opts.max_iter
             qp.settings.eps_primal_inf = opts.eps_primal_infeasibility
+            qp.settings.nb_iterative_refinement = opts.iterative_refinement
             qp.settings.verbose = False
             # Closest-feasible ("elastic") mode costs several times more: fallback only.
             qp.settings.primal_infeasibility_solving = elastic
