@@ -123,10 +123,13 @@ class QPOptions:
             it infeasible, so the cap is the price of detecting infeasibility, and an
             unsolved plain QP falls back to the elastic one. Default 60.
         max_iter_elastic: cap of the elastic re-solve. Default 2000.
-        eps_primal_infeasibility: proxsuite's primal infeasibility test threshold. A loose
-            value (1e-2) ends hopeless plain QPs early but also calls feasible, badly
-            conditioned linearisations infeasible; the elastic step that then replaces the
-            Newton step is biased and makes the SQP converge only linearly. Default 1e-6.
+        eps_primal_infeasibility: proxsuite's primal infeasibility test threshold. 1e-2
+            calls feasible, badly conditioned linearisations infeasible (the elastic step
+            that then replaces the Newton step is biased: the SQP converges only linearly);
+            1e-6 detects truly infeasible ones only at the iteration cap. On dumped sofa and
+            plate QPs, 1e-4 detected every infeasible one within 11-18 proxsuite outer
+            iterations, but it raised a false alarm on the box tests at eps = 1e-6; 1e-5
+            detects some early and raised none. Default 1e-5.
         iterative_refinement: proxsuite's ``nb_iterative_refinement`` (its default is
             10). One step reaches the same tolerance with the same iterations on our QPs
             and saves 12-20% of the solve time (sofa_pillow 9.3-10.2 s -> 8.0-8.3 s).
@@ -137,7 +140,7 @@ class QPOptions:
     eps_rel: float = 0.0
     max_iter: int = 60
     max_iter_elastic: int = 2000
-    eps_primal_infeasibility: float = 1e-6
+    eps_primal_infeasibility: float = 1e-5
     iterative_refinement: int = 1
 
     def __post_init__(self):
