@@ -448,11 +448,9 @@ class InnerMPCC:
         # lambda = 0 and a gap phi > 0, the linearised complementarity lambda phi <= eps
         # would forbid both closing the gap and raising the force, and the first QPs of a
         # solve would be infeasible linearisations.
-        bare = np.bincount(Lo.point_step, minlength=L.n_steps) == 0 if Lo.n_points else np.ones(L.n_steps, bool)
-        bare_fresh = fresh[bare[L.point_step[fresh]]]
-        if len(bare_fresh):
-            count = np.bincount(L.point_step[bare_fresh], minlength=L.n_steps)
-            new.values[L.point(L.LAM_N)[bare_fresh]] = self.force_scale / count[L.point_step[bare_fresh]]
+        # Every point of a bare step is fresh, so the share is m g / points_per_step.
+        bare_fresh = fresh[Lo.points_per_step[L.point_step[fresh]] == 0]
+        new.values[L.point(L.LAM_N)[bare_fresh]] = self.force_scale / L.points_per_step[L.point_step[bare_fresh]]
         self.refresh_frames(new)
         self.reset_slacks(new, fresh)
         return new
