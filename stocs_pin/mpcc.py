@@ -556,6 +556,15 @@ class InnerMPCC:
         eq, ineq, _ = self._assemble(it, eps, jacobian=False)
         return eq, ineq[0], ineq[1], ineq[2]
 
+    def balance_residuals(self, it: Iterate) -> tuple[np.ndarray, np.ndarray]:
+        """Net force (N) and torque about the centre of mass (N m) on the object at each
+        step, world frame, (T, 3) each: the residual of the balance rows (0 when balanced).
+        Adding a contact force ``F`` at world offset ``b`` from the centre of mass changes
+        them by ``F`` and ``b x F``."""
+        eq, _, _ = self._assemble(it, 0.0, jacobian=False)
+        bal = eq[: 6 * self.layout.n_steps].reshape(-1, 6)
+        return bal[:, :3].copy(), bal[:, 3:].copy()
+
     def linearize(self, it: Iterate, eps: float) -> tuple:
         """``(c_eq, J_eq, c_in, J_in, l_in, u_in)`` at ``it`` (unscaled rows, CSC Jacobians)."""
         eq, ineq, jac = self._assemble(it, eps, jacobian=True)

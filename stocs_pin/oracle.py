@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pinocchio as pin
+from scipy.spatial import cKDTree
 
 from .geometry.sdf import SignedDistanceField
 
@@ -221,3 +222,88 @@ def _append_unique(cloud: np.ndarray, old: np.ndarray, new: np.ndarray, eps: flo
         kept.append(i)
         kept_pts = np.vstack([kept_pts, p])
     return np.asarray(kept, dtype=np.int64)
+
+
+def cancel_rate(v: np.ndarray, normals: np.ndarray, friction: float) -> np.ndarray:
+    """``max over unit F in the friction cone of -F . v``, per row: (n, 3) -> (n,).
+
+    The cone has axis ``normals`` (any length) and half-angle ``atan(friction)``; for a
+    direction ``-v`` at angle ``a`` from the axis the best unit force is at angle
+    ``max(0, a - atan mu)`` from ``-v``.
+    """
+    n = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+    v_norm = np.linalg.norm(v, axis=1)
+    cos_a = -np.einsum("ij,ij->i", v, n) / np.maximum(v_norm, 1e-300)
+    angle = np.arccos(np.clip(cos_a, -1.0, 1.0))
+    return v_norm * np.cos(np.maximum(0.0, angle - np.arctan(friction)))
+
+
+def support_points(
+    closest: ClosestPoints,
+    rotations: np.ndarray,
+    positions: np.ndarray,
+    index_sets: list[np.ndarray],
+    net_force: np.ndarray,
+    net_torque: np.ndarray,
+    com: np.ndarray,
+    friction: float,
+    force_scale: float,
+    length_scale: float,
+    d_max: float,
+    uniqueness: float,
+    per_step: int = 1,
+    tolerance: float = 1e-6,
+) -> list[np.ndarray]:
+    """Index sets grown by the points that best cancel the unbalanced wrench.
+
+    When the inner MPCC is locally infeasible, the balance rows keep a residual wrench
+    ``(f_t, tau_t)`` at the steps whose index points cannot hold the object, and if
+    nothing penetrates, the oracles above find nothing new. This is the pricing step of
+    column generation: a contact force ``F`` at world offset ``b`` from the centre of mass
+    changes the scaled residual by ``F . v`` with ``v = f/W + (tau/(W L)) x b / L``, so
+    the best force in a point's friction cone (normal ``n``, half-angle ``atan mu``)
+    reduces it at the rate ``|v| cos(max(0, angle(-v, n) - atan mu))``. At every step
+    whose scaled residual exceeds ``tolerance``, the ``per_step`` cloud points with the
+    largest positive rate are added, among those within ``d_max`` of the environment and
+    farther than ``uniqueness`` from the step's index points.
+
+    Args:
+        closest: the cloud and environment.
+        rotations, positions: the poses, (T, 3, 3) and (T, 3).
+        index_sets: current index sets (cloud indices per step).
+        net_force, net_torque: balance residuals, (T, 3), N and N m (world frame, torque
+            about the centre of mass), e.g. from :meth:`InnerMPCC.balance_residuals`.
+        com: centre of mass in the object frame.
+        friction: environment friction coefficient.
+        force_scale, length_scale: the weight m g (N) and object size (m) scaling the rows.
+        d_max, uniqueness: as in :class:`OracleOptions`.
+        per_step: points added per unbalanced step.
+        tolerance: scaled residual below which a step counts as balanced.
+    """
+    cloud, env = closest.cloud, closest.environment
+    f_s = net_force / force_scale
+    tau_s = net_torque / (force_scale * length_scale)
+    out = []
+    for t, old in enumerate(index_sets):  # loop over time steps; points are vectorised
+        old = np.asarray(old, dtype=np.int64)
+        if max(np.abs(f_s[t]).max(), np.abs(tau_s[t]).max()) <= tolerance:
+            out.append(old)
+            continue
+        R, x = rotations[t], positions[t]
+        world = cloud @ R.T + x
+        phi, grad = env.evaluate(world)
+        near = np.flatnonzero(phi < d_max)
+        if len(old) and len(near):
+            gap, _ = cKDTree(cloud[old]).query(cloud[near])
+            near = near[gap > uniqueness]
+        b = (cloud[near] - com) @ R.T
+        v = f_s[t] + np.cross(tau_s[t], b) / length_scale
+        rate = cancel_rate(v, grad[near], friction)
+        best = np.argsort(-rate)
+        best = near[best[rate[best] > 0.0]]
+        chosen: list[int] = []
+        while len(best) and len(chosen) < per_step:  # per_step picks, each vectorised
+            chosen.append(int(best[0]))
+            best = best[np.linalg.norm(cloud[best] - cloud[best[0]], axis=1) > uniqueness]
+        out.append(np.concatenate([old, np.asarray(chosen, dtype=np.int64)]))
+    return out

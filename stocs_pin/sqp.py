@@ -175,7 +175,8 @@ class SQPOptions:
             linearisations are infeasible (elastic QPs) and the l1 merit fell by less than
             the fraction ``stall_decrease`` over the last ``stall_window`` QPs: the index
             set cannot be made feasible here, and the QPs are better spent after the
-            oracle has grown it. Defaults 4 and 0.02.
+            oracle has grown it. 2% let plane_shoe creep at ~0.7% per QP for 50-QP stages
+            (47 s); 10% hands such stages to the outer loop (11 s). Defaults 4 and 0.1.
         verbose: log one table row per iteration at INFO level.
         scholtes: the relaxation schedule.
         qp: proxsuite settings.
@@ -191,7 +192,7 @@ class SQPOptions:
     line_search_steps: int = 12
     armijo: float = 1e-4
     stall_window: int = 4
-    stall_decrease: float = 0.02
+    stall_decrease: float = 0.1
     verbose: bool = False
     scholtes: ScholtesOptions = field(default_factory=ScholtesOptions)
     qp: QPOptions = field(default_factory=QPOptions)

@@ -23,7 +23,7 @@ import pinocchio as pin
 
 from .fileio import atomic_write
 from .mpcc import InnerMPCC, Iterate
-from .oracle import ClosestPoints, OracleOptions, select
+from .oracle import ClosestPoints, OracleOptions, select, support_points
 from .problem import TrajectoryProblem
 from .sqp import SQPOptions, SQPSolver, Status, residuals
 
@@ -44,6 +44,11 @@ class StocsOptions:
         inner_iterations_growth: extra QPs allowed per further outer iteration. Default 5.
         penetration_tolerance: largest accepted penetration of any cloud point at any step,
             m. Default 1e-3 (1 mm).
+        support_points: after an inner solve that ended locally infeasible, add this many
+            points per unbalanced step, chosen by :func:`~stocs_pin.oracle.support_points`
+            (the near-contact points whose friction cones best cancel the residual wrench).
+            Without them the paper's oracles add nothing when an infeasible iterate does not
+            penetrate, and the loop stops. 0 gives the paper's Alg. 1. Default 1.
         verbose: log one line per outer iteration at INFO level.
     """
 
@@ -53,12 +58,15 @@ class StocsOptions:
     inner_iterations: int = 20
     inner_iterations_growth: int = 5
     penetration_tolerance: float = 1e-3
+    support_points: int = 1
     verbose: bool = False
 
     def __post_init__(self):
         for name in ("max_outer_iterations", "inner_iterations"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.support_points < 0:
+            raise ValueError(f"support_points must be >= 0, got {self.support_points}")
         if self.inner_iterations_growth < 0:
             raise ValueError(f"inner_iterations_growth must be >= 0, got {self.inner_iterations_growth}")
         if not self.penetration_tolerance > 0:
@@ -275,6 +283,8 @@ def solve(
     for k in range(1, opts.max_outer_iterations + 1):
         t_iter = time.perf_counter()
         new_sets = select(opts.oracle, closest, it.rotations, it.positions, index_sets)
+        if opts.support_points and sqp_res is not None and _ended_infeasible(sqp_res):
+            new_sets = _add_support_points(opts, problem, mpcc, it, closest, new_sets)
         grew = any(len(n) > len(o) for n, o in zip(new_sets, index_sets))
         if grew or k == 1:
             new_mpcc = InnerMPCC(problem, [cloud[i] for i in new_sets])
@@ -311,6 +321,26 @@ def solve(
                 break
     return _result(problem, mpcc, it, index_sets, history, logs, closest, success, status, message,
                    time.perf_counter() - t_start, cloud)
+
+
+def _ended_infeasible(sqp_res) -> bool:
+    """The inner solve stopped at an infeasible linearisation: stalled, or out of budget
+    while still in elastic mode."""
+    if sqp_res.status is Status.INFEASIBLE:
+        return True
+    return (sqp_res.status is Status.ITERATION_LIMIT and bool(sqp_res.log)
+            and sqp_res.log[-1].qp_mode == "elastic")
+
+
+def _add_support_points(opts: StocsOptions, problem: TrajectoryProblem, mpcc: InnerMPCC, it: Iterate,
+                        closest: ClosestPoints, index_sets: list[np.ndarray]) -> list[np.ndarray]:
+    mpcc.refresh_frames(it)
+    net_force, net_torque = mpcc.balance_residuals(it)
+    return support_points(
+        closest, it.rotations, it.positions, index_sets, net_force, net_torque, problem.body.com,
+        problem.friction, mpcc.force_scale, mpcc.length_scale, opts.oracle.d_max, opts.oracle.uniqueness,
+        per_step=opts.support_points, tolerance=max(10 * opts.sqp.tolerance, 1e-6),
+    )
 
 
 def _result(problem, mpcc: InnerMPCC, it: Iterate, index_sets, history, logs, closest, success, status,

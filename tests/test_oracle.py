@@ -114,3 +114,74 @@ def test_all_refuses_dense_clouds():
     with pytest.raises(ValueError, match="ALL oracle"):
         select(OracleOptions(kind=OracleKind.ALL), ClosestPoints(cloud, HalfSpace()), R, x,
                [np.zeros(0, np.int64)] * 3)
+
+
+def test_cancel_rate_is_the_best_force_in_the_cone():
+    """Closed form against a dense sampling of unit forces inside each friction cone."""
+    from stocs_pin.mpcc import tangent_basis
+    from stocs_pin.oracle import cancel_rate
+
+    rng = np.random.default_rng(3)
+    v = rng.normal(size=(40, 3))
+    normals = rng.normal(size=(40, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    mu = 0.6
+    rate = cancel_rate(v, 2.0 * normals, mu)  # the normals' length must not matter
+    t1, t2 = tangent_basis(normals)
+    ang = np.linspace(0, 2 * np.pi, 720, endpoint=False)
+    tilt = np.linspace(0, np.arctan(mu), 200)
+    a, s = np.meshgrid(ang, tilt, indexing="ij")
+    a, s = a.ravel(), s.ravel()
+    for i in range(len(v)):
+        F = (np.cos(s)[:, None] * normals[i] + np.sin(s)[:, None]
+             * (np.cos(a)[:, None] * t1[i] + np.sin(a)[:, None] * t2[i]))
+        sampled = np.max(-F @ v[i])
+        assert sampled <= rate[i] + 1e-12
+        assert sampled == pytest.approx(rate[i], abs=2e-4 * np.linalg.norm(v[i]))
+
+
+def box_cloud(a=0.05, h=0.05, n=11):
+    """Surface samples of the box [-a, a]^2 x [-h, h]."""
+    g = np.linspace(-1, 1, n)
+    u, w = np.meshgrid(g, g, indexing="ij")
+    u, w = u.ravel(), w.ravel()
+    faces = [np.c_[a * u, a * w, np.full_like(u, s * h)] for s in (-1, 1)]
+    faces += [np.c_[np.full_like(u, s * a), a * u, h * w] for s in (-1, 1)]
+    faces += [np.c_[a * u, np.full_like(u, s * a), h * w] for s in (-1, 1)]
+    return np.unique(np.round(np.concatenate(faces), 12), axis=0)
+
+
+def test_support_points_pick_the_corner_that_cancels_the_tipping_torque():
+    """A box resting on one bottom corner: its weight tips it about that corner; the
+    point that best cancels the torque is the opposite bottom corner. A balanced step
+    gets nothing."""
+    from stocs_pin.oracle import support_points
+
+    a, h, m, g = 0.05, 0.05, 1.0, 9.81
+    cloud = box_cloud(a, h)
+    T = 2
+    R = np.repeat(np.eye(3)[None], T, axis=0)
+    x = np.tile([0.0, 0.0, h], (T, 1))
+    corner = int(np.flatnonzero(np.all(np.isclose(cloud, [-a, -a, -h]), axis=1))[0])
+    index_sets = [np.array([corner]), np.array([corner])]
+    F = np.array([0.0, 0.0, m * g])  # the corner carries the weight: forces balance ...
+    b = cloud[corner]
+    net_force = np.zeros((T, 3))
+    net_torque = np.stack([np.cross(b, F), np.zeros(3)])  # ... torques do not (step 0)
+    closest = ClosestPoints(cloud, HalfSpace())
+    out = support_points(closest, R, x, index_sets, net_force, net_torque, np.zeros(3), 0.5, m * g, 2 * a,
+                         d_max=0.01, uniqueness=0.005, per_step=1)
+    assert len(out[0]) == 2 and out[0][0] == corner
+    np.testing.assert_allclose(cloud[out[0][1]], [a, a, -h])
+    assert list(out[1]) == [corner]
+    # Adding normal force at the chosen point reduces the residual torque.
+    p = cloud[out[0][1]]
+    assert np.linalg.norm(net_torque[0] + np.cross(p, [0, 0, 0.1 * m * g])) < np.linalg.norm(net_torque[0])
+    # Two per step: distinct points, both farther than the uniqueness radius apart.
+    two = support_points(closest, R, x, index_sets, net_force, net_torque, np.zeros(3), 0.5, m * g, 2 * a,
+                         d_max=0.01, uniqueness=0.005, per_step=2)[0]
+    assert len(two) == 3 and np.linalg.norm(cloud[two[1]] - cloud[two[2]]) > 0.005
+    # Nothing near the plane (d_max) means nothing to add.
+    far = support_points(closest, R, x + [0, 0, 0.1], index_sets, net_force, net_torque, np.zeros(3), 0.5,
+                         m * g, 2 * a, d_max=0.01, uniqueness=0.005)
+    assert list(far[0]) == [corner]

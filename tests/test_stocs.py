@@ -84,8 +84,29 @@ def test_impossible_task_reports_failure_with_a_reason():
 def test_a_reported_success_is_always_physical(kind):
     """Other oracles may fail (the paper's Table I); a claimed success must hold up."""
     task = load_builtin("box_push")
-    result = solve(task.problem, task.points, stocs_options_for(task, kind))
+    # Two outer iterations keep the test short (MVO and TAMVO need ~7 and ~14 here, with
+    # QPs of ~10 points per step costing ~1 s each).
+    result = solve(task.problem, task.points, stocs_options_for(task, kind, max_outer_iterations=2))
     if result.success:
         assert check(task.problem, result, task.points).passes(task.problem, complementarity=1e-4 * (1 + 1e-3))
     else:
         assert result.message
+
+
+def test_support_points_grow_the_sets_of_an_infeasible_inner_problem():
+    """TAMVO on box_push: one point per step cannot balance the box, and the infeasible
+    iterate does not penetrate, so the paper's loop (support_points=0) stops as locally
+    infeasible without growing; the pricing step adds points at the unbalanced steps."""
+    task = load_builtin("box_push")
+    plain = solve(task.problem, task.points,
+                  stocs_options_for(task, OracleKind.TAMVO, support_points=0, max_outer_iterations=4))
+    assert not plain.success and plain.status == "infeasible"
+    grown = solve(task.problem, task.points,
+                  stocs_options_for(task, OracleKind.TAMVO, support_points=1, max_outer_iterations=len(plain.iterations)))
+    n_plain = sum(len(s) for s in plain.index_history[-1])
+    n_grown = sum(len(s) for s in grown.index_history[-1])
+    assert n_grown > n_plain
+    # Growth only: every earlier index set is a prefix of the later one.
+    for before, after in zip(grown.index_history, grown.index_history[1:]):
+        for b, a in zip(before, after):
+            assert list(a[: len(b)]) == list(b)
