@@ -33,6 +33,7 @@ from __future__ import annotations
 import enum
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -60,6 +61,8 @@ class Status(enum.Enum):
     """The line search could not reduce the violation (locally infeasible problem)."""
     NUMERICAL_FAILURE = "numerical_failure"
     """NaN/inf in the problem data or a QP that proxsuite could not solve."""
+    INTERRUPTED = "interrupted"
+    """The caller's ``interrupt`` test stopped the solve after an accepted step."""
 
 
 @dataclass(frozen=True)
@@ -386,6 +389,7 @@ class SQPSolver:
         iterate: Iterate,
         eps_start: float | None = None,
         max_iterations: int | None = None,
+        interrupt: Callable[[Iterate], str | None] | None = None,
     ) -> SQPResult:
         """Solve ``mpcc`` from ``iterate`` down the Scholtes schedule.
 
@@ -400,11 +404,14 @@ class SQPSolver:
             eps_start: first relaxation (default ``scholtes.eps_initial``); a warm start
                 near a solution can start at ``eps_min``.
             max_iterations: QP budget (default ``options.max_iterations``).
+            interrupt: called with the iterate after every accepted step; a returned
+                message stops the solve with :attr:`Status.INTERRUPTED` (the STOCS loop
+                uses it to hand back an iterate whose non-index points sink deep).
         """
         opts = self.options
         budget = opts.max_iterations if max_iterations is None else int(max_iterations)
         schedule = opts.scholtes.schedule(eps_start)
-        run = _Run(budget=budget)
+        run = _Run(budget=budget, interrupt=interrupt)
         t_start = time.perf_counter()
         it = iterate.copy()
         if opts.verbose:
@@ -586,6 +593,10 @@ class SQPSolver:
                     return Status.CONVERGED, "stalled within 10x the tolerance", it
                 return Status.INFEASIBLE, "line search failed to reduce the violation", it
             it = trial
+            if run.interrupt is not None:
+                reason = run.interrupt(it)
+                if reason:
+                    return Status.INTERRUPTED, reason, it
 
 
 def _elastic(weights, A, C, n_comp: int, penalty: float):
@@ -607,6 +618,7 @@ class _Run:
     """Counters shared by the stages of one solve."""
 
     budget: int
+    interrupt: Callable | None = None
     used: int = 0
     timings: Timings = field(default_factory=Timings)
     history: list = field(default_factory=list)

@@ -49,6 +49,11 @@ class StocsOptions:
             (the near-contact points whose friction cones best cancel the residual wrench).
             Without them the paper's oracles add nothing when an infeasible iterate does not
             penetrate, and the loop stops. 0 gives the paper's Alg. 1. Default 1.
+        exchange_penetration: an inner solve is handed back to the oracle as soon as an
+            accepted step sinks some cloud point deeper than this, m (the index points
+            cannot hold the object there; ``inf`` disables, as in the paper, where each
+            inner solve runs its budget). Not applied when the oracle added nothing.
+            Default 1e-2.
         verbose: log one line per outer iteration at INFO level.
     """
 
@@ -59,12 +64,15 @@ class StocsOptions:
     inner_iterations_growth: int = 5
     penetration_tolerance: float = 1e-3
     support_points: int = 1
+    exchange_penetration: float = 1e-2
     verbose: bool = False
 
     def __post_init__(self):
         for name in ("max_outer_iterations", "inner_iterations"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.exchange_penetration > 0:
+            raise ValueError(f"exchange_penetration must be > 0, got {self.exchange_penetration}")
         if self.support_points < 0:
             raise ValueError(f"support_points must be >= 0, got {self.support_points}")
         if self.inner_iterations_growth < 0:
@@ -292,7 +300,15 @@ def solve(
             mpcc, index_sets = new_mpcc, new_sets
         history.append([i.copy() for i in index_sets])
         budget = opts.inner_iterations + opts.inner_iterations_growth * (k - 1)
-        sqp_res = solver.solve(mpcc, it, max_iterations=budget)
+        interrupt = None
+        if np.isfinite(opts.exchange_penetration) and (grew or k == 1):
+            # Only sinking deeper than the limit *and* than at the start counts.
+            limit = max(opts.exchange_penetration, closest.deepest_penetration(it.rotations, it.positions))
+
+            def interrupt(x: Iterate, limit=limit) -> str | None:
+                depth = closest.deepest_penetration(x.rotations, x.positions)
+                return f"a cloud point sank {depth:.3g} m deep" if depth > limit else None
+        sqp_res = solver.solve(mpcc, it, max_iterations=budget, interrupt=interrupt)
         if sqp_res.status is Status.NUMERICAL_FAILURE:
             status, message = sqp_res.status, f"inner solve failed: {sqp_res.message}"
             break

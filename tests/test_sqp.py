@@ -173,6 +173,24 @@ def test_an_infeasible_stage_stops_when_the_violation_stalls():
         assert res.status in (Status.INFEASIBLE, Status.NUMERICAL_FAILURE), res.status
 
 
+def test_interrupt_stops_after_the_first_accepted_step_it_flags():
+    start = pin.SE3(np.eye(3), np.array([0.5, 0.5, 0.02]))
+    goal = pin.SE3(np.eye(3), np.array([0.5, 0.7, 0.0]))
+    pb = TrajectoryProblem(HalfSpace(), BODY, PUSHER, start, goal, n_steps=11, bounds=UNIT_BOX,
+                           start_tolerance=0.03)
+    mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
+    seen = []
+
+    def interrupt(it):
+        seen.append(it.positions[:, 2].min())
+        return "low" if len(seen) == 2 else None
+
+    res = SQPSolver(SQPOptions()).solve(mpcc, mpcc.initial_iterate(), interrupt=interrupt)
+    assert res.status is Status.INTERRUPTED and res.message == "low"
+    assert res.iterations == 2 and len(seen) == 2
+    assert res.iterate.positions[:, 2].min() == seen[-1]  # the flagged iterate is returned
+
+
 def test_options_are_validated():
     with pytest.raises(ValueError, match="eps_min"):
         ScholtesOptions(eps_initial=1e-6, eps_min=1e-4)

@@ -98,11 +98,13 @@ def test_support_points_grow_the_sets_of_an_infeasible_inner_problem():
     iterate does not penetrate, so the paper's loop (support_points=0) stops as locally
     infeasible without growing; the pricing step adds points at the unbalanced steps."""
     task = load_builtin("box_push")
-    plain = solve(task.problem, task.points,
-                  stocs_options_for(task, OracleKind.TAMVO, support_points=0, max_outer_iterations=4))
+    no_exchange = float("inf")  # isolate the support points from the sinking hand-back
+    plain = solve(task.problem, task.points, stocs_options_for(
+        task, OracleKind.TAMVO, support_points=0, max_outer_iterations=4, exchange_penetration=no_exchange))
     assert not plain.success and plain.status == "infeasible"
-    grown = solve(task.problem, task.points,
-                  stocs_options_for(task, OracleKind.TAMVO, support_points=1, max_outer_iterations=len(plain.iterations)))
+    grown = solve(task.problem, task.points, stocs_options_for(
+        task, OracleKind.TAMVO, support_points=1, max_outer_iterations=len(plain.iterations),
+        exchange_penetration=no_exchange))
     n_plain = sum(len(s) for s in plain.index_history[-1])
     n_grown = sum(len(s) for s in grown.index_history[-1])
     assert n_grown > n_plain
@@ -110,3 +112,20 @@ def test_support_points_grow_the_sets_of_an_infeasible_inner_problem():
     for before, after in zip(grown.index_history, grown.index_history[1:]):
         for b, a in zip(before, after):
             assert list(a[: len(b)]) == list(b)
+
+
+def test_a_sinking_inner_solve_is_handed_back_to_the_oracle():
+    """TAMVO's single point per step cannot hold the box: the first inner step sinks its
+    other corners. With a 2 mm exchange depth the solve stops there and the oracle adds
+    the sunk points; with ``inf`` (the paper's loop) the inner solve runs on."""
+    task = load_builtin("box_push")
+    opts = stocs_options_for(task, OracleKind.TAMVO, max_outer_iterations=2, exchange_penetration=2e-3)
+    res = solve(task.problem, task.points, opts)
+    first, second = res.iterations[0], res.iterations[1]
+    assert first.sqp_status == "interrupted" and first.penetration > 2e-3
+    assert second.index_points > first.index_points
+    paper = solve(task.problem, task.points, stocs_options_for(
+        task, OracleKind.TAMVO, max_outer_iterations=1, exchange_penetration=float("inf")))
+    assert paper.iterations[0].sqp_status != "interrupted"
+    with pytest.raises(ValueError, match="exchange_penetration"):
+        stocs_options_for(task, exchange_penetration=0.0)
