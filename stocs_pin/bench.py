@@ -82,7 +82,7 @@ TABLE_II_ORACLE = OracleKind.TAMVO_SD_TS
 DEFAULT_REFERENCE = REPO_ROOT.parent / "shared" / "bench" / "reference_times.md"
 
 RUN_COLUMNS = [
-    "task", "oracle", "environment", "object", "paper_task", "stand_in", "points", "paper_points",
+    "task", "oracle", "loop", "environment", "object", "paper_task", "stand_in", "points", "paper_points",
     "success", "solver_success", "physics_pass", "status", "outer_iterations", "avg_index_points",
     "qps", "time_s", "penetration_m", "complementarity", "balance_force_N", "balance_torque_Nm",
     "friction_cone_N", "start_error", "goal_error", "message", "result",
@@ -99,6 +99,10 @@ TABLE2_COLUMNS = [
 
 # =========================================================================== running
 _TASKS: dict[str, PaperTask] = {}  # read by the worker processes (fork)
+#: Which outer loop the runs use: "stocs_pin" (ours: support points and the hand-back on
+#: sinking) or "paper" (Alg. 1 as published). Set by ``--paper-loop``; read by the workers.
+_LOOP = {"name": "stocs_pin"}
+PAPER_LOOP = {"support_points": 0, "exchange_penetration": float("inf")}
 
 
 def run_one(ptask: PaperTask, kind: OracleKind, out_dir: Path | None, verbose: int = 0) -> dict:
@@ -114,10 +118,13 @@ def run_one(ptask: PaperTask, kind: OracleKind, out_dir: Path | None, verbose: i
         "task": ptask.name, "oracle": kind.value, "environment": ptask.display_environment,
         "object": ptask.display_object, "paper_task": ptask.paper.task if ptask.paper else ptask.kind,
         "stand_in": ptask.stand_in, "points": ptask.n_points, "paper_points": ptask.paper_points,
+        "loop": _LOOP["name"],
     }  # fmt: skip
     # Logging only (never a solver setting): one line per outer iteration into the run's
     # log file (and the console with -v); -vv adds one line per SQP iteration.
     extra = {"verbose": True}
+    if _LOOP["name"] == "paper":
+        extra.update(PAPER_LOOP)
     if verbose >= 2:
         extra["sqp"] = SQPOptions(verbose=True)
     options = ptask.stocs_options(kind, **extra)
@@ -216,7 +223,7 @@ def _failed_row(job, status: str, message: str, seconds: float) -> dict:
         "task": name, "oracle": kind_value, "environment": p.display_environment,
         "object": p.display_object, "paper_task": p.paper.task if p.paper else p.kind,
         "stand_in": p.stand_in, "points": p.n_points, "paper_points": p.paper_points,
-        "success": False, "solver_success": False, "physics_pass": False, "status": status,
+        "loop": _LOOP["name"], "success": False, "solver_success": False, "physics_pass": False, "status": status,
         "message": message + (f" after {len(iterations)} completed outer iterations"
                               if iterations else ""),
         "time_s": seconds, "outer_iterations": len(iterations),
@@ -544,6 +551,8 @@ def _reusable_rows(journal: Path, time_limit: float | None) -> dict:
             row = json.loads(line)
         except json.JSONDecodeError:
             continue
+        if row.get("loop", "stocs_pin") != _LOOP["name"]:
+            continue
         limit = row.get("time_limit_s")
         if row.get("status") == "time_limit":
             ok = limit == time_limit
@@ -600,6 +609,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--cache-dir", type=Path, default=None,
                         help="disk cache of baked grid SDFs (default $STOCS_PIN_CACHE or "
                              "~/.cache/stocs_pin)")
+    parser.add_argument("--paper-loop", action="store_true",
+                        help="run the paper's Alg. 1 as published: no support points for "
+                             "infeasible inner solves, no hand-back on sinking (default: "
+                             "stocs_pin's loop)")
     parser.add_argument("-q", "--quiet", action="store_true", help="print only the final tables")
     parser.add_argument("-v", "--verbose", action="count", default=0,
                         help="per-outer-iteration logs (-vv: also per SQP iteration)")
@@ -671,6 +684,7 @@ def bench_main(argv=None) -> int:
             "its mesh with the file's mass (SOURCES.md: the file's inertia values are "
             "placeholders).", "")
 
+    _LOOP["name"] = "paper" if args.paper_loop else "stocs_pin"
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     jobs = [(name, kind.value, str(out_dir), args.verbose) for name in ptasks for kind in kinds]
@@ -730,6 +744,12 @@ def bench_main(argv=None) -> int:
         f"{f' ({len(runs) - len(jobs)} more reused with --resume)' if len(runs) > len(jobs) else ''}"
         f". Models: "
         f"{Path(models).resolve()}. Code: {commit}.",
+        "",
+        "Outer loop: " + ("the paper's Alg. 1 as published (`--paper-loop`: no support points, "
+                          "no hand-back on sinking)." if _LOOP["name"] == "paper" else
+                          "stocs_pin's (support points for locally infeasible inner solves, hand-back "
+                          "to the oracle when a step sinks the cloud > 1 cm; `--paper-loop` runs the "
+                          "paper's)."),
         "",
     ]
     printed = []

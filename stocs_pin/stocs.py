@@ -7,6 +7,19 @@ the SQP has converged *and* the deepest penetration of the **whole** point cloud
 trajectory is within tolerance. The paper's line search between the old and the new
 iterate (Alg. 1, line 13) is the SQP's own backtracking on the l1 merit of ``P(Y^k)``,
 which starts from the transferred old iterate and accepts only merit decreases.
+
+Two additions to the paper's loop (both can be switched off in :class:`StocsOptions`):
+
+- **Support points.** An inner solve can end locally infeasible with the object
+  unbalanced but nothing penetrating; the paper's oracles then add nothing and the loop
+  stops. The residual wrench prices every near-contact cloud point (the rate at which the
+  best force in its friction cone cancels it, as in column generation), and the best one
+  is added at each unbalanced step (:func:`~stocs_pin.oracle.support_points`).
+- **Hand-back on sinking.** When an accepted SQP step sinks some cloud point deeper than
+  ``exchange_penetration``, the inner solve stops and the oracle sees that iterate: the
+  paper runs only a few NLP steps per outer iteration for the same reason, and without it
+  a small index set lets the object sink through the environment (11 cm for the koala
+  stand-in) before the oracle can react.
 """
 
 from __future__ import annotations

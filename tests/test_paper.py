@@ -346,3 +346,17 @@ def test_table1_outputs_on_tiny_task(tiny_dir, tmp_path):
     again = list(csv.DictReader((out / "table1.csv").open()))
     assert again == rows
     assert "2 more reused with --resume" in (out / "tables.md").read_text()
+
+
+def test_paper_loop_is_recorded_and_not_mixed_on_resume(tiny_dir, tmp_path):
+    """--paper-loop runs are labelled, and --resume never reuses a run of the other loop."""
+    out = tmp_path / "loop"
+    args = ["--models", str(tiny_dir), "--out", str(out), "--oracles", "TAMVO+SD+TS", "-q"]
+    bench_main(args)
+    bench_main(args + ["--paper-loop", "--resume"])
+    text = (out / "tables.md").read_text()
+    assert "reused with --resume" not in text and "as published" in text
+    journal = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]
+    assert [r["loop"] for r in journal] == ["stocs_pin", "paper"]
+    bench_main(args + ["--resume"])  # our loop again: reuses the first run only
+    assert "1 more reused with --resume" in (out / "tables.md").read_text()
