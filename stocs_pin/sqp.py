@@ -113,6 +113,9 @@ class ScholtesOptions:
 #: variables are below this fraction of the scaled violation.
 ELASTIC_RETRY_RATIO = 0.5
 
+#: Halvings of a step flagged by the caller's ``interrupt`` test before giving up on it.
+INTERRUPT_HALVINGS = 8
+
 
 @dataclass(frozen=True)
 class QPOptions:
@@ -390,6 +393,7 @@ class SQPSolver:
         eps_start: float | None = None,
         max_iterations: int | None = None,
         interrupt: Callable[[Iterate], str | None] | None = None,
+        shorten_interrupted: bool = True,
     ) -> SQPResult:
         """Solve ``mpcc`` from ``iterate`` down the Scholtes schedule.
 
@@ -407,11 +411,14 @@ class SQPSolver:
             interrupt: called with the iterate after every accepted step; a returned
                 message stops the solve with :attr:`Status.INTERRUPTED` (the STOCS loop
                 uses it to hand back an iterate whose non-index points sink deep).
+            shorten_interrupted: halve a flagged step until ``interrupt`` accepts it
+                (at most ``INTERRUPT_HALVINGS`` times, else no step) before handing the
+                iterate back; otherwise the flagged step itself is handed back.
         """
         opts = self.options
         budget = opts.max_iterations if max_iterations is None else int(max_iterations)
         schedule = opts.scholtes.schedule(eps_start)
-        run = _Run(budget=budget, interrupt=interrupt)
+        run = _Run(budget=budget, interrupt=interrupt, shorten=shorten_interrupted)
         t_start = time.perf_counter()
         it = iterate.copy()
         if opts.verbose:
@@ -577,6 +584,20 @@ class SQPSolver:
                     accepted = True
                     break
                 alpha *= 0.5
+            reason = None
+            if accepted and run.interrupt is not None:
+                reason = run.interrupt(trial)
+                if reason and run.shorten:
+                    # Shorten the step until the caller's test passes (a merit decrease
+                    # still required), then hand the iterate back; no step if none does.
+                    a = 0.5 * alpha
+                    trial, alpha = it, 0.0
+                    for _ in range(INTERRUPT_HALVINGS):
+                        t2 = mpcc.retract(it, d, a)
+                        if run.interrupt(t2) is None and self._violation(mpcc, t2, eps)[0] <= merit0:
+                            trial, alpha = t2, a
+                            break
+                        a *= 0.5
             timings.other += time.perf_counter() - t0
             entry = IterationLog(
                 run.used, eps, viol0, merit0, float(np.max(np.abs(d) / mpcc.variable_scale())),
@@ -593,10 +614,8 @@ class SQPSolver:
                     return Status.CONVERGED, "stalled within 10x the tolerance", it
                 return Status.INFEASIBLE, "line search failed to reduce the violation", it
             it = trial
-            if run.interrupt is not None:
-                reason = run.interrupt(it)
-                if reason:
-                    return Status.INTERRUPTED, reason, it
+            if reason:
+                return Status.INTERRUPTED, reason, it
 
 
 def _elastic(weights, A, C, n_comp: int, penalty: float):
@@ -619,6 +638,7 @@ class _Run:
 
     budget: int
     interrupt: Callable | None = None
+    shorten: bool = True
     used: int = 0
     timings: Timings = field(default_factory=Timings)
     history: list = field(default_factory=list)

@@ -16,7 +16,9 @@ Two additions to the paper's loop (both can be switched off in :class:`StocsOpti
   best force in its friction cone cancels it, as in column generation), and the best one
   is added at each unbalanced step (:func:`~stocs_pin.oracle.support_points`).
 - **Hand-back on sinking.** When an accepted SQP step sinks some cloud point deeper than
-  ``exchange_penetration``, the inner solve stops and the oracle sees that iterate: the
+  ``exchange_penetration``, the inner solve stops and the oracle sees that iterate (in
+  environments other than the half-space, the step is first shortened to stay within the
+  limit: past the medial surface of a thin part, contact normals point the wrong way): the
   paper runs only a few NLP steps per outer iteration for the same reason, and without it
   a small index set lets the object sink through the environment (11 cm for the koala
   stand-in) before the oracle can react.
@@ -321,7 +323,14 @@ def solve(
             def interrupt(x: Iterate, limit=limit) -> str | None:
                 depth = closest.deepest_penetration(x.rotations, x.positions)
                 return f"a cloud point sank {depth:.3g} m deep" if depth > limit else None
-        sqp_res = solver.solve(mpcc, it, max_iterations=budget, interrupt=interrupt)
+        # Where the environment's gradient is reliable at any depth (the half-space), the
+        # sinking step itself is handed back: its deepest points are the most telling.
+        # Elsewhere the step is shortened to stay within the limit, so that no cloud point
+        # is carried past a medial surface (the far half of a thin board), where the
+        # contact normal would push the object through.
+        shorten = problem.environment.reliable_depth < 10 * opts.exchange_penetration
+        sqp_res = solver.solve(mpcc, it, max_iterations=budget, interrupt=interrupt,
+                               shorten_interrupted=shorten)
         if sqp_res.status is Status.NUMERICAL_FAILURE:
             status, message = sqp_res.status, f"inner solve failed: {sqp_res.message}"
             break

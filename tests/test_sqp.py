@@ -173,7 +173,7 @@ def test_an_infeasible_stage_stops_when_the_violation_stalls():
         assert res.status in (Status.INFEASIBLE, Status.NUMERICAL_FAILURE), res.status
 
 
-def test_interrupt_stops_after_the_first_accepted_step_it_flags():
+def test_interrupt_shortens_the_flagged_step_and_hands_it_back():
     start = pin.SE3(np.eye(3), np.array([0.5, 0.5, 0.02]))
     goal = pin.SE3(np.eye(3), np.array([0.5, 0.7, 0.0]))
     pb = TrajectoryProblem(HalfSpace(), BODY, PUSHER, start, goal, n_steps=11, bounds=UNIT_BOX,
@@ -182,13 +182,17 @@ def test_interrupt_stops_after_the_first_accepted_step_it_flags():
     seen = []
 
     def interrupt(it):
-        seen.append(it.positions[:, 2].min())
+        seen.append(it.values.copy())
         return "low" if len(seen) == 2 else None
 
-    res = SQPSolver(SQPOptions()).solve(mpcc, mpcc.initial_iterate(), interrupt=interrupt)
+    start = mpcc.initial_iterate()
+    res = SQPSolver(SQPOptions()).solve(mpcc, start, interrupt=interrupt)
     assert res.status is Status.INTERRUPTED and res.message == "low"
-    assert res.iterations == 2 and len(seen) == 2
-    assert res.iterate.positions[:, 2].min() == seen[-1]  # the flagged iterate is returned
+    # The 2nd step was flagged; its half (3rd call, not flagged) is what comes back.
+    assert res.iterations == 2 and len(seen) == 3
+    np.testing.assert_array_equal(res.iterate.values, seen[2])
+    full, half, before = seen[1], seen[2], seen[0]
+    np.testing.assert_allclose(half - before, 0.5 * (full - before), atol=1e-12)
 
 
 def test_options_are_validated():

@@ -117,12 +117,24 @@ def test_support_points_grow_the_sets_of_an_infeasible_inner_problem():
 def test_a_sinking_inner_solve_is_handed_back_to_the_oracle():
     """TAMVO's single point per step cannot hold the box: the first inner step sinks its
     other corners. With a 2 mm exchange depth the solve stops there and the oracle adds
-    the sunk points; with ``inf`` (the paper's loop) the inner solve runs on."""
+    the sunk points; with ``inf`` (the paper's loop) the inner solve runs on. On the
+    half-space the sinking step itself is handed back; in any other field (here the same
+    plane in a union with a far-away ball) it is first shortened to stay within 2 mm."""
+    from dataclasses import replace
+
+    from stocs_pin.geometry.sdf import HalfSpace, Sphere, Union
+
     task = load_builtin("box_push")
     opts = stocs_options_for(task, OracleKind.TAMVO, max_outer_iterations=2, exchange_penetration=2e-3)
     res = solve(task.problem, task.points, opts)
     first, second = res.iterations[0], res.iterations[1]
     assert first.sqp_status == "interrupted" and first.penetration > 2e-3
+    assert second.index_points > first.index_points
+    plane_and_ball = Union([HalfSpace(), Sphere([5.0, 5.0, 5.0], 0.1)])
+    assert plane_and_ball.reliable_depth == 0.0 and HalfSpace().reliable_depth == np.inf
+    res = solve(replace(task.problem, environment=plane_and_ball), task.points, opts)
+    first, second = res.iterations[0], res.iterations[1]
+    assert first.sqp_status == "interrupted" and 1e-4 < first.penetration <= 2e-3
     assert second.index_points > first.index_points
     paper = solve(task.problem, task.points, stocs_options_for(
         task, OracleKind.TAMVO, max_outer_iterations=1, exchange_penetration=float("inf")))

@@ -135,6 +135,13 @@ class SignedDistanceField(abc.ABC):
             H[:, :, axis] = (self.evaluate(p + e)[1] - self.evaluate(p - e)[1]) / (2 * self.hessian_step)
         return 0.5 * (H + np.swapaxes(H, 1, 2))
 
+    #: Depth (m) down to which ``-grad phi`` is known to lead back out of the solid the
+    #: way a point came in. Past the medial surface of a bounded solid (e.g. halfway
+    #: through a thin shelf board) the gradient points out of the *far* side, so contact
+    #: normals there push an object through. Conservative default 0; the half-space has
+    #: no medial surface (inf).
+    reliable_depth: float = 0.0
+
     @property
     def lipschitz(self) -> float:
         """An upper bound on ``|grad phi|`` (1 for exact SDFs); used for exact pruning.
@@ -153,6 +160,8 @@ class HalfSpace(SignedDistanceField):
     from the world origin along the unit normal (metres): ``HalfSpace((0, 0, 2), 0.5)`` is
     the solid below ``z = 0.5``.
     """
+
+    reliable_depth = float("inf")
 
     def __init__(self, normal=(0.0, 0.0, 1.0), offset: float = 0.0):
         normal = np.asarray(normal, dtype=np.float64).reshape(3)
