@@ -394,6 +394,7 @@ class SQPSolver:
         max_iterations: int | None = None,
         interrupt: Callable[[Iterate], str | None] | None = None,
         shorten_interrupted: bool = True,
+        start_elastic: bool = False,
     ) -> SQPResult:
         """Solve ``mpcc`` from ``iterate`` down the Scholtes schedule.
 
@@ -414,11 +415,14 @@ class SQPSolver:
             shorten_interrupted: halve a flagged step until ``interrupt`` accepts it
                 (at most ``INTERRUPT_HALVINGS`` times, else no step) before handing the
                 iterate back; otherwise the flagged step itself is handed back.
+            start_elastic: solve the first QP in elastic mode without trying the plain
+                one (for a start known to linearise infeasibly: proving that costs the
+                plain QP its iteration cap).
         """
         opts = self.options
         budget = opts.max_iterations if max_iterations is None else int(max_iterations)
         schedule = opts.scholtes.schedule(eps_start)
-        run = _Run(budget=budget, interrupt=interrupt, shorten=shorten_interrupted)
+        run = _Run(budget=budget, interrupt=interrupt, shorten=shorten_interrupted, start_elastic=start_elastic)
         t_start = time.perf_counter()
         it = iterate.copy()
         if opts.verbose:
@@ -492,7 +496,7 @@ class SQPSolver:
         weights[mpcc.motion_mask()] *= opts.motion_weight
         n = mpcc.layout.size
         used_here = 0
-        go_elastic = False
+        go_elastic = elastic and run.start_elastic and run.used == 0
         merits: list[float] = []  # l1 merit before each QP of this stage
         elastic_run = 0  # consecutive elastic QPs
         retry_wait, retry_backoff = 0, 1  # elastic QPs to wait before the next plain attempt
@@ -639,6 +643,7 @@ class _Run:
     budget: int
     interrupt: Callable | None = None
     shorten: bool = True
+    start_elastic: bool = False
     used: int = 0
     timings: Timings = field(default_factory=Timings)
     history: list = field(default_factory=list)

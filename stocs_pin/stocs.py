@@ -329,8 +329,13 @@ def solve(
         # is carried past a medial surface (the far half of a thin board), where the
         # contact normal would push the object through.
         shorten = problem.environment.reliable_depth < 10 * opts.exchange_penetration
+        # Fresh points that penetrate cannot be pushed out while the old active contacts
+        # stay closed (the linearised complementarity pins them): that first plain QP
+        # is infeasible, and proving it costs proxsuite its iteration cap.
+        start_elastic = bool(grew and k > 1 and mpcc.layout.n_points
+                             and problem.environment.distance(mpcc.world_points(it)).min() < 0.0)
         sqp_res = solver.solve(mpcc, it, max_iterations=budget, interrupt=interrupt,
-                               shorten_interrupted=shorten)
+                               shorten_interrupted=shorten, start_elastic=start_elastic)
         if sqp_res.status is Status.NUMERICAL_FAILURE:
             status, message = sqp_res.status, f"inner solve failed: {sqp_res.message}"
             break

@@ -195,6 +195,28 @@ def test_interrupt_shortens_the_flagged_step_and_hands_it_back():
     np.testing.assert_allclose(half - before, 0.5 * (full - before), atol=1e-12)
 
 
+def test_start_elastic_skips_the_plain_attempt_and_still_converges():
+    start = pin.SE3(np.eye(3), np.array([0.5, 0.5, 0.02]))
+    goal = pin.SE3(np.eye(3), np.array([0.5, 0.7, 0.0]))
+    pb = TrajectoryProblem(HalfSpace(), BODY, PUSHER, start, goal, n_steps=11, bounds=UNIT_BOX,
+                           start_tolerance=0.03)
+    mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
+    calls = []
+    solver = SQPSolver(SQPOptions(scholtes=ScholtesOptions(eps_min=1e-6)))
+    plain_qp = solver._solve_qp
+
+    def counting(H, A, b, C, l, u, last_resort=False):
+        calls.append(last_resort)
+        return plain_qp(H, A, b, C, l, u, last_resort)
+
+    solver._solve_qp = counting
+    res = solver.solve(mpcc, mpcc.initial_iterate(), start_elastic=True)
+    assert res.status is Status.CONVERGED, res.message
+    assert res.log[0].qp_mode == "elastic" and calls[0] is True  # no plain QP first
+    f_res, m_res, _ = physics_residuals(mpcc, res.iterate)
+    assert f_res <= 1e-6 and m_res <= 1e-6
+
+
 def test_options_are_validated():
     with pytest.raises(ValueError, match="eps_min"):
         ScholtesOptions(eps_initial=1e-6, eps_min=1e-4)
