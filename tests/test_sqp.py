@@ -26,6 +26,15 @@ def box_problem(goal_xyz, robot=None, quasi_dynamic=True, n_steps=11):
                              quasi_dynamic=quasi_dynamic, bounds=UNIT_BOX)
 
 
+def hovering_box_problem():
+    """A box pushed 20 cm that starts 2 cm above the plane (zero forces): the first
+    linearisations are infeasible and need elastic QPs."""
+    start = pin.SE3(np.eye(3), np.array([0.5, 0.5, 0.02]))
+    goal = pin.SE3(np.eye(3), np.array([0.5, 0.7, 0.0]))
+    return TrajectoryProblem(HalfSpace(), BODY, PUSHER, start, goal, n_steps=11, bounds=UNIT_BOX,
+                             start_tolerance=0.03)
+
+
 def physics_residuals(mpcc, it):
     """Newton-Euler residual per step from the solution's forces and its finite-differenced
     motion (not from the solver's own constraint functions)."""
@@ -132,10 +141,7 @@ def test_elastic_mode_is_left_and_convergence_is_fast_at_the_end():
     # The box starts 2 cm above the plane with zero forces: the first linearisations are
     # infeasible and need elastic QPs. Regression: the elastic step used to stick for the
     # whole solve and its quadratic penalty gave linear convergence (~7x per QP here).
-    start = pin.SE3(np.eye(3), np.array([0.5, 0.5, 0.02]))
-    goal = pin.SE3(np.eye(3), np.array([0.5, 0.7, 0.0]))
-    pb = TrajectoryProblem(HalfSpace(), BODY, PUSHER, start, goal, n_steps=11, bounds=UNIT_BOX,
-                           start_tolerance=0.03)
+    pb = hovering_box_problem()
     mpcc, res = solve(pb)
     assert res.status is Status.CONVERGED, res.message
     modes = [g.qp_mode for g in res.log]
@@ -174,10 +180,7 @@ def test_an_infeasible_stage_stops_when_the_violation_stalls():
 
 
 def test_interrupt_shortens_the_flagged_step_and_hands_it_back():
-    start = pin.SE3(np.eye(3), np.array([0.5, 0.5, 0.02]))
-    goal = pin.SE3(np.eye(3), np.array([0.5, 0.7, 0.0]))
-    pb = TrajectoryProblem(HalfSpace(), BODY, PUSHER, start, goal, n_steps=11, bounds=UNIT_BOX,
-                           start_tolerance=0.03)
+    pb = hovering_box_problem()
     mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
     seen = []
 
@@ -196,10 +199,7 @@ def test_interrupt_shortens_the_flagged_step_and_hands_it_back():
 
 
 def test_start_elastic_skips_the_plain_attempt_and_still_converges():
-    start = pin.SE3(np.eye(3), np.array([0.5, 0.5, 0.02]))
-    goal = pin.SE3(np.eye(3), np.array([0.5, 0.7, 0.0]))
-    pb = TrajectoryProblem(HalfSpace(), BODY, PUSHER, start, goal, n_steps=11, bounds=UNIT_BOX,
-                           start_tolerance=0.03)
+    pb = hovering_box_problem()
     mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
     calls = []
     solver = SQPSolver(SQPOptions(scholtes=ScholtesOptions(eps_min=1e-6)))
