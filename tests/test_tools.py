@@ -1,0 +1,42 @@
+"""The diagnostic tools: the static-rest LP of tools/check_rest_poses.py."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from stocs_pin.geometry.sdf import HalfSpace
+from stocs_pin.problem import RigidObject, TrajectoryProblem
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_tool(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "tools" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_rest_lp_holds_a_flat_box_and_not_one_on_its_edge():
+    tool = load_tool("check_rest_poses")
+    side, m = 0.1, 0.5
+    g = np.linspace(-side / 2, side / 2, 11)
+    u, v = np.meshgrid(g, g, indexing="ij")
+    bottom = np.c_[u.ravel(), v.ravel(), np.full(u.size, -side / 2)]
+    cloud = np.concatenate([bottom, bottom * [1, 1, -1]])  # bottom and top faces, centred
+    body = RigidObject(m, [0, 0, 0], np.eye(3) * m * side**2 / 6, size=side)
+    pose = pin.SE3(np.eye(3), np.array([0, 0, 0.3]))
+    pb = TrajectoryProblem(HalfSpace(), body, None, pose, pose)
+    flat, n_flat = tool.rest_residual(pb, cloud, np.eye(3), np.array([0, 0, 0.3]), 3e-4)
+    assert flat < 1e-9 and n_flat == 121  # lowered onto the plane: the whole bottom face
+    # Tilted 0.3 rad about x it touches along one edge only, not below the centre of mass:
+    # without a robot, the cheapest imbalance is the weight's torque about that edge,
+    # m g d with d the horizontal distance from the centre of mass to the edge.
+    R = pin.exp3(np.array([0.3, 0.0, 0.0]))
+    tilted, n_edge = tool.rest_residual(pb, cloud, R, np.array([0, 0, 0.3]), 3e-4)
+    assert n_edge == 11
+    edges = np.array([[0, -side / 2, -side / 2], [0, side / 2, -side / 2]]) @ R.T
+    d = abs(edges[np.argmin(edges[:, 2]), 1])
+    assert np.isclose(tilted, m * 9.81 * d, rtol=1e-6)

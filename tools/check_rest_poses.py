@@ -1,0 +1,103 @@
+#!/usr/bin/env python3
+"""Can the object rest at the start and goal poses of the paper's tasks? An LP check.
+
+Independent of the solver: for each pose, rotations on a grid inside the task's rotation
+relaxation are tried; each is moved along world z until the cloud touches the
+environment, and a linear program asks whether friction-pyramid forces at the cloud
+points within ``--band`` of the environment, plus the robot contacts' pyramids, can
+cancel the weight (force and torque about the centre of mass). It prints the smallest
+l1 residual of that static balance, in N. A residual > 0 at every rotation means that
+pose cannot be reached at rest: a plan must still be moving there (the quasi-dynamic
+momentum terms allow it), which makes the task much harder.
+
+    python tools/check_rest_poses.py [--tasks plane_koala,shelf_basket] [--band 3e-4] [--grid 5]
+
+Exit code 0; 2 on bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+
+import numpy as np
+import pinocchio as pin
+from scipy.optimize import linprog
+
+from stocs_pin.mpcc import pyramid_edges
+from stocs_pin.paper import PaperTaskError, load_paper_tasks
+
+#: Near-contact points used per pose at most (a random subset beyond that keeps the LP small).
+MAX_POINTS = 3000
+
+
+def rest_residual(problem, cloud: np.ndarray, rotation: np.ndarray, position: np.ndarray, band: float):
+    """``(l1 residual of static balance in N, number of contact points)`` at one pose."""
+    k = problem.friction_edges
+    x = position.copy()
+    for _ in range(50):  # move along z until the cloud touches (exact in one step on a plane)
+        gap = problem.environment.distance(cloud @ rotation.T + x).min()
+        if abs(gap) < 1e-6:
+            break
+        x[2] -= gap
+    world = cloud @ rotation.T + x
+    phi, grad = problem.environment.evaluate(world)
+    near = np.flatnonzero(phi < band)
+    if len(near) > MAX_POINTS:
+        near = np.random.default_rng(0).choice(near, MAX_POINTS, replace=False)
+    normals = grad[near] / np.linalg.norm(grad[near], axis=1, keepdims=True)
+    forces = [(normals[:, None, :] + problem.friction * pyramid_edges(normals, k)).reshape(-1, 3)]
+    points = [np.repeat(world[near], k, axis=0)]
+    if problem.robot is not None:
+        rn = problem.robot.normals @ rotation.T
+        forces.append((rn[:, None, :] + problem.robot.friction * pyramid_edges(rn, k)).reshape(-1, 3))
+        points.append(np.repeat(problem.robot.points @ rotation.T + x, k, axis=0))
+    G, P = np.concatenate(forces), np.concatenate(points)
+    com = rotation @ problem.body.com + x
+    A = np.vstack([G.T, np.cross(P - com, G).T])
+    b = -np.concatenate([problem.body.mass * problem.gravity, np.zeros(3)])
+    # min |A f - b|_1 over f >= 0: split the residual into two non-negative parts.
+    cost = np.concatenate([np.zeros(len(G)), np.ones(12)])
+    res = linprog(cost, A_eq=np.hstack([A, np.eye(6), -np.eye(6)]), b_eq=b, bounds=(0, None), method="highs")
+    if res.status != 0:
+        raise RuntimeError(f"LP failed: {res.message}")
+    return float(res.fun), len(near)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--models", default=None, help="folder with tasks.json (default: the paper's)")
+    parser.add_argument("--tasks", default=None, help="comma-separated task names (default: all)")
+    parser.add_argument("--band", type=float, default=3e-4,
+                        help="largest distance of a contact point, m (default 3e-4: complementarity "
+                             "1e-4 with forces ~0.3 N)")
+    parser.add_argument("--grid", type=int, default=5, help="rotations per axis inside the relaxation (default 5)")
+    args = parser.parse_args(argv)
+    if not args.band > 0 or args.grid < 1:
+        print("check_rest_poses: error: --band must be > 0 and --grid >= 1", file=sys.stderr)
+        return 2
+    names = [n.strip() for n in args.tasks.split(",")] if args.tasks else None
+    try:
+        tasks = load_paper_tasks(args.models, names) if args.models else load_paper_tasks(names=names)
+    except (PaperTaskError, ValueError, OSError) as exc:
+        print(f"check_rest_poses: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{'task':15s} {'pose':5s} {'weight N':>8s} {'at file rotation':>17s} {'best in relaxation':>19s}  points")
+    for name, pt in tasks.items():
+        pb = pt.problem
+        for label, pose, tol in (("start", pb.start, pb.start_tolerance), ("goal", pb.goal, pb.goal_tolerance)):
+            r0, n0 = rest_residual(pb, pt.points, pose.rotation, pose.translation, args.band)
+            g = np.linspace(-tol, tol, args.grid)
+            best, best_n = r0, n0
+            for w in itertools.product(g, g, g):  # a few hundred LPs at most
+                r, n = rest_residual(pb, pt.points, pose.rotation @ pin.exp3(np.array(w)), pose.translation, args.band)
+                if r < best:
+                    best, best_n = r, n
+            stand_in = " †" if pt.stand_in else ""
+            print(f"{name + stand_in:15s} {label:5s} {pb.weight:8.3f} {r0:17.2e} {best:19.2e}  {best_n}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
