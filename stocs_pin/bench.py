@@ -105,6 +105,16 @@ _LOOP = {"name": "stocs_pin"}
 PAPER_LOOP = {"support_points": 0, "exchange_penetration": float("inf")}
 
 
+def _task_row(ptask: PaperTask, oracle: str) -> dict:
+    """The columns of a run's row that describe the task, the oracle and the loop."""
+    return {
+        "task": ptask.name, "oracle": oracle, "loop": _LOOP["name"],
+        "environment": ptask.display_environment, "object": ptask.display_object,
+        "paper_task": ptask.paper.task if ptask.paper else ptask.kind, "stand_in": ptask.stand_in,
+        "points": ptask.n_points, "paper_points": ptask.paper_points,
+    }  # fmt: skip
+
+
 def run_one(ptask: PaperTask, kind: OracleKind, out_dir: Path | None, verbose: int = 0) -> dict:
     """Solve one task with one oracle, check it, save it; the row (see ``RUN_COLUMNS``).
 
@@ -114,12 +124,7 @@ def run_one(ptask: PaperTask, kind: OracleKind, out_dir: Path | None, verbose: i
     from .stocs import solve
     from .verify import check
 
-    row = {
-        "task": ptask.name, "oracle": kind.value, "environment": ptask.display_environment,
-        "object": ptask.display_object, "paper_task": ptask.paper.task if ptask.paper else ptask.kind,
-        "stand_in": ptask.stand_in, "points": ptask.n_points, "paper_points": ptask.paper_points,
-        "loop": _LOOP["name"],
-    }  # fmt: skip
+    row = _task_row(ptask, kind.value)
     # Logging only (never a solver setting): one line per outer iteration into the run's
     # log file (and the console with -v); -vv adds one line per SQP iteration.
     extra = {"verbose": True}
@@ -220,10 +225,8 @@ def _failed_row(job, status: str, message: str, seconds: float) -> dict:
     p = _TASKS[name]
     iterations = _iterations_from_log(_log_path(out_dir, name, OracleKind(kind_value)))
     return {
-        "task": name, "oracle": kind_value, "environment": p.display_environment,
-        "object": p.display_object, "paper_task": p.paper.task if p.paper else p.kind,
-        "stand_in": p.stand_in, "points": p.n_points, "paper_points": p.paper_points,
-        "loop": _LOOP["name"], "success": False, "solver_success": False, "physics_pass": False, "status": status,
+        **_task_row(p, kind_value),
+        "success": False, "solver_success": False, "physics_pass": False, "status": status,
         "message": message + (f" after {len(iterations)} completed outer iterations"
                               if iterations else ""),
         "time_s": seconds, "outer_iterations": len(iterations),

@@ -300,6 +300,12 @@ def solve(
     logs: list[OuterIterationLog] = []
     status, message, success = Status.ITERATION_LIMIT, "outer iteration limit reached", False
     sqp_res = None
+    # Where the environment's gradient is reliable at any depth (the half-space), a sinking
+    # step itself is handed back: its deepest points are the most telling. Elsewhere it is
+    # shortened to stay within the limit, so that no cloud point is carried past a medial
+    # surface (the far half of a thin board), where the contact normal would push the
+    # object through.
+    shorten_sinking = bool(np.isfinite(problem.environment.reliable_depth))
     if opts.verbose:
         log.info("%5s %8s %5s %10s %10s %10s %8s", "outer", "idx/step", "QPs", "penetr.", "compl.",
                  "balance", "time")
@@ -323,19 +329,13 @@ def solve(
             def interrupt(x: Iterate, limit=limit) -> str | None:
                 depth = closest.deepest_penetration(x.rotations, x.positions)
                 return f"a cloud point sank {depth:.3g} m deep" if depth > limit else None
-        # Where the environment's gradient is reliable at any depth (the half-space), the
-        # sinking step itself is handed back: its deepest points are the most telling.
-        # Elsewhere the step is shortened to stay within the limit, so that no cloud point
-        # is carried past a medial surface (the far half of a thin board), where the
-        # contact normal would push the object through.
-        shorten = problem.environment.reliable_depth < 10 * opts.exchange_penetration
         # Fresh points that penetrate cannot be pushed out while the old active contacts
         # stay closed (the linearised complementarity pins them): that first plain QP
         # is infeasible, and proving it costs proxsuite its iteration cap.
         start_elastic = bool(grew and k > 1 and mpcc.layout.n_points
                              and problem.environment.distance(mpcc.world_points(it)).min() < 0.0)
         sqp_res = solver.solve(mpcc, it, max_iterations=budget, interrupt=interrupt,
-                               shorten_interrupted=shorten, start_elastic=start_elastic)
+                               shorten_interrupted=shorten_sinking, start_elastic=start_elastic)
         if sqp_res.status is Status.NUMERICAL_FAILURE:
             status, message = sqp_res.status, f"inner solve failed: {sqp_res.message}"
             break
