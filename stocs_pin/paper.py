@@ -74,10 +74,16 @@ paper's koala contact points sit 0.186 m above its base and 0.06 m off its axis)
 basket as an :func:`~stocs_pin.geometry.shapes.open_basket` of 0.36 x 0.24 x 0.22 m (the
 paper's contacts sit at x = 0.178 m, z = 0.19-0.21 m on its side). They are sampled to
 the paper's point count when the file gives one (67,359 and 71,961), else at the
-resolution. The object frame (not the task's poses) is then shifted so that the start
-pose rests on the environment (smallest signed distance of the cloud 0), and the robot
-contact points are projected onto the stand-in's surface (closest surface point; inward
-normal = minus the outward face normal there). :attr:`PaperTask.stand_in` is True and
+resolution. The file's start and goal poses are rest poses of the real object, so the
+stand-in is fitted to rest at both, with the task's poses unchanged (``_fit_stand_in``):
+the basket (:attr:`StandIn.stands_on_base`) is expressed level at the start pose, the
+object frame is shifted so that the start pose rests on the environment (smallest signed
+distance of the cloud 0), and the vertices that penetrate the environment at the goal
+pose are projected onto its surface (the koala's goal pose sinks the blob 3.9 mm into
+the plane: flattened, it gets a contact patch under its centre of mass; without it,
+neither stand-in could rest at its goal, ``tools/check_rest_poses.py``). The robot
+contact points are then projected onto the stand-in's surface (closest surface point;
+inward normal = minus the outward face normal there). :attr:`PaperTask.stand_in` is True and
 the notes give the shift and the projection distances.
 
 Validation
@@ -88,7 +94,7 @@ signed distance at each is stored in :attr:`PaperTask.start_check` /
 (``ok`` False and a note), never fixed.
 
 Public API: :func:`load_paper_tasks`, :func:`read_tasks_json`, :class:`PaperTask`,
-:class:`PaperRow`, :class:`PoseCheck`, :class:`PaperTaskError`, :func:`closest_points_on_mesh`,
+:class:`PaperRow`, :class:`PoseCheck`, :class:`StandIn`, :class:`PaperTaskError`, :func:`closest_points_on_mesh`,
 :data:`PAPER_TABLE_I`, :data:`TABLE_I_ORACLES`, :data:`DEFAULT_MODELS_DIR`.
 """
 
@@ -100,6 +106,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -158,20 +165,43 @@ QUATERNION_TOLERANCE = 1e-5
 #: Smallest penetration tolerance of the start/goal check, m (absorbs round-off).
 MIN_PENETRATION_TOLERANCE = 1e-6
 
+@dataclass(frozen=True)
+class StandIn:
+    """How to generate the stand-in of an object whose mesh is missing.
+
+    Attributes:
+        description: the generator call and the shape, for notes and reports.
+        make: returns a closed TriangleMesh, upright with its base on z = 0.
+        stands_on_base: the object rests on a base face (a container). The file's start
+            pose is a rest pose of the real object, so the stand-in is expressed in the
+            object frame level at the start pose: any tilt of the start quaternion is the
+            tilt of the real scan's frame, which a flat base would turn into an edge
+            contact. Objects without a preferred face (the koala) are used as generated.
+    """
+
+    description: str
+    make: Callable[[], TriangleMesh]
+    stands_on_base: bool
+
+
 #: Stand-in generators for objects whose mesh is not available, by object name.
-#: Each entry: (description, factory returning a closed TriangleMesh in the object frame).
 STAND_INS = {
-    "koala": (
+    "koala": StandIn(
         "shapes.blob(radius=0.06, subdivisions=5, axis_scale=(1.0, 0.9, 1.4), seed=0): a dense "
         "scan-like closed blob of 0.125 x 0.116 x 0.187 m, centred in x, y and resting on z = 0",
         lambda: shapes.blob(radius=0.06, subdivisions=5, axis_scale=(1.0, 0.9, 1.4), seed=0),
+        stands_on_base=False,
     ),
-    "basket": (
+    "basket": StandIn(
         "shapes.open_basket(extents=(0.36, 0.24, 0.22), wall_thickness=0.005): an open-top "
         "thin-walled box, centred in x, y and resting on z = 0",
         lambda: shapes.open_basket(extents=(0.36, 0.24, 0.22), wall_thickness=0.005),
+        stands_on_base=True,
     ),
 }
+
+#: Gauss-Newton projections of a stand-in's penetrating vertices onto the environment.
+FLATTEN_ITERATIONS = 5
 
 _DISPLAY_ENVIRONMENT = {"fractal": "Curve"}
 _DISPLAY_OBJECT = {"cube": "Box"}
@@ -694,27 +724,25 @@ def _load_one(label, folder, name, table, env_cache, cache_dir, seed) -> PaperTa
             ob.fail(f"{ob.key('mesh')} '{ob.raw('mesh')}' is not available and there is no "
                     f"stand-in for object '{obj_name}' (known: {', '.join(STAND_INS)})")
         stand_in = True
-        description, factory = STAND_INS[obj_name]
-        base_mesh = factory()
+        spec = STAND_INS[obj_name]
+        base_mesh = spec.make()
         if not np.all(scale == 1.0):
             base_mesh = base_mesh.scaled(scale)
+        mesh, shift, fit_notes = _fit_stand_in(spec, base_mesh, part.sdf, start, goal)
         count = paper.points if paper is not None else None
-        points = sample_surface(base_mesh, resolution, seed=seed, count=count)
+        points = sample_surface(mesh, resolution, seed=seed, count=count)
         how = (f"sampled to the paper's count {count}" if count is not None
                else f"sampled at {resolution * 1e3:g} mm")
         notes.append(f"STAND-IN object: the {obj_name} mesh '{ob.raw('mesh')}' is not available; "
-                     f"using {description}; {how} (our rule at {resolution * 1e3:g} mm would give "
-                     f"{sample_count(base_mesh, resolution)})")
-        # Shift the object frame so that the start pose rests on the environment.
-        shift = np.zeros(3)
-        for _ in range(50):
-            gap = clearance(part.sdf, points + shift, start)
-            if abs(gap) <= 1e-9:
-                break
-            shift = shift - start.rotation.T @ np.array([0.0, 0.0, gap])
-        mesh = TriangleMesh(base_mesh.vertices + shift, base_mesh.faces,
+                     f"using {spec.description}; {how} (our rule at {resolution * 1e3:g} mm would "
+                     f"give {sample_count(mesh, resolution)})")
+        notes.extend(fit_notes)
+        # The cloud's own smallest distance (not the vertices') is what rests at the start.
+        cloud_shift = _rest_shift(part.sdf, points, start)
+        shift = shift + cloud_shift
+        mesh = TriangleMesh(mesh.vertices + cloud_shift, mesh.faces,
                             source=f"stand-in {obj_name}: {base_mesh.source}")
-        points = points + shift
+        points = points + cloud_shift
         notes.append(f"stand-in object frame shifted by {np.round(shift * 1e3, 3).tolist()} mm "
                      f"(object frame) so that the start pose rests on the environment; the task's "
                      f"poses are unchanged")
@@ -786,6 +814,63 @@ def _load_one(label, folder, name, table, env_cache, cache_dir, seed) -> PaperTa
         robot_offsets=offsets, start_check=checks[0], goal_check=checks[1],
         environment_exact=exact,
     )
+
+
+def _rest_shift(sdf: SignedDistanceField, points: np.ndarray, pose: pin.SE3) -> np.ndarray:
+    """Object-frame shift along the pose's world z after which ``points`` touch ``sdf``."""
+    shift = np.zeros(3)
+    for _ in range(50):  # exact in one step on a plane; a few on a curved surface
+        gap = clearance(sdf, points + shift, pose)
+        if abs(gap) <= 1e-9:
+            break
+        shift = shift - pose.rotation.T @ np.array([0.0, 0.0, gap])
+    return shift
+
+
+def _fit_stand_in(spec: StandIn, mesh: TriangleMesh, sdf: SignedDistanceField, start: pin.SE3,
+                  goal: pin.SE3) -> tuple[TriangleMesh, np.ndarray, list[str]]:
+    """Place a generated stand-in in the object frame so that it can rest where the real one did.
+
+    The file's start and goal poses are rest poses of the real object; a generated shape
+    held at them generally floats, penetrates or touches at a single point, and then no
+    plan can end at rest (``tools/check_rest_poses.py``). So, with the task's poses left
+    unchanged: (1) a ``stands_on_base`` stand-in is rotated to be level at the start pose;
+    (2) the object frame is shifted along the start's world z until the shape touches;
+    (3) the vertices that penetrate the environment at the goal pose are projected onto
+    its surface (the real object's contact patch there, flattened), and the start shift is
+    redone in case that moved the start's support.
+
+    Returns ``(mesh, shift, notes)``; ``shift`` is the total object-frame translation.
+    """
+    notes = []
+    vertices = mesh.vertices.copy()
+    if spec.stands_on_base:
+        vertices = vertices @ start.rotation  # R_start^T v: upright in the world at the start
+        tilt = np.degrees(np.arccos(np.clip(start.rotation[2, 2], -1.0, 1.0)))
+        notes.append(f"stand-in levelled at the start pose (it stands on its base): the start "
+                     f"quaternion tilts the object z axis by {tilt:.2f} deg from vertical")
+    shift = _rest_shift(sdf, vertices, start)
+    vertices = vertices + shift
+    world = vertices @ goal.rotation.T + goal.translation
+    depth = -min(0.0, float(sdf.distance(world).min()))
+    moved = np.zeros(len(world), dtype=bool)
+    for _ in range(FLATTEN_ITERATIONS):
+        phi, grad = sdf.evaluate(world)
+        inside = np.flatnonzero(phi < 0.0)
+        if len(inside) == 0:
+            break
+        g = grad[inside]
+        # Newton step along the gradient onto phi = 0 (exact on a plane in one step).
+        world[inside] -= (phi[inside] / np.maximum(np.einsum("ij,ij->i", g, g), 1e-12))[:, None] * g
+        moved[inside] = True
+    if moved.any():
+        vertices = (world - goal.translation) @ goal.rotation
+        extra = _rest_shift(sdf, vertices, start)
+        vertices, shift = vertices + extra, shift + extra
+        notes.append(f"stand-in flattened where it penetrated the environment at the goal pose "
+                     f"(depth {depth * 1e3:.2f} mm, {int(moved.sum())} vertices projected onto "
+                     f"the surface) so that it can rest there")
+    return TriangleMesh(vertices, mesh.faces, source=mesh.source), shift, notes
 
 
 def _read_row(node: _Node) -> PaperRow:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import importlib.util
 import json
 import os
 from pathlib import Path
@@ -306,6 +307,31 @@ def test_paper_stand_ins(paper_tasks):
         assert np.allclose(p.problem.robot.normals, -n)
     assert paper_tasks["plane_koala"].n_points == 67359
     assert paper_tasks["shelf_basket"].n_points == 71961
+
+
+@needs_paper
+def test_paper_stand_ins_can_rest_at_start_and_goal(paper_tasks):
+    """The file's poses are rest poses of the real objects: the fitted stand-ins rest there.
+
+    Independent check: the static-rest LP of tools/check_rest_poses.py at the file's own
+    rotations. Unfitted (the generated shapes as they are), the koala's goal on the plane
+    and the basket's goal on the shelf leave 1.6e-2 N and 7.2e-2 N unbalanced even at the
+    best rotation inside the relaxation.
+    """
+    spec = importlib.util.spec_from_file_location(
+        "check_rest_poses", Path(__file__).resolve().parents[1] / "tools" / "check_rest_poses.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    for name in sorted(STAND_INS):
+        p = paper_tasks[name]
+        assert p.start_check.ok and p.goal_check.ok, name
+        for pose in (p.problem.start, p.problem.goal):
+            residual, n_contacts = tool.rest_residual(
+                p.problem, p.task.points, pose.rotation, pose.translation, 3e-4)
+            assert residual < 1e-6 and n_contacts >= 3, (name, residual, n_contacts)
+            if name == "shelf_basket":  # levelled: its whole base touches, not one edge (96)
+                assert n_contacts >= 1000, n_contacts
+    assert any("flattened" in n for n in paper_tasks["plane_koala"].notes)
 
 
 @needs_paper
