@@ -16,7 +16,9 @@ Two additions to the paper's loop (both can be switched off in :class:`StocsOpti
   best force in its friction cone cancels it, as in column generation), and the best one
   is added at each unbalanced step (:func:`~stocs_pin.oracle.support_points`).
 - **Hand-back on sinking.** When an accepted SQP step sinks some cloud point deeper than
-  ``exchange_penetration``, the inner solve stops and the oracle sees that iterate (in
+  ``exchange_penetration`` (and deeper than at the start, or, from a deeper start, once
+  the index points are out: :func:`sinking_test`), the inner solve stops and the oracle
+  sees that iterate (in
   environments other than the half-space, the step is first shortened to stay within the
   limit: past the medial surface of a thin part, contact normals point the wrong way): the
   paper runs only a few NLP steps per outer iteration for the same reason, and without it
@@ -30,6 +32,7 @@ import json
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -67,7 +70,9 @@ class StocsOptions:
         exchange_penetration: an inner solve is handed back to the oracle as soon as an
             accepted step sinks some cloud point deeper than this, m (the index points
             cannot hold the object there; ``inf`` disables, as in the paper, where each
-            inner solve runs its budget). Not applied when the oracle added nothing.
+            inner solve runs its budget); from a start deeper than this, once the index
+            points are within ``penetration_tolerance`` (:func:`sinking_test`). Not
+            applied when the oracle added nothing.
             Default 1e-2.
         verbose: log one line per outer iteration at INFO level.
     """
@@ -323,12 +328,9 @@ def solve(
         budget = opts.inner_iterations + opts.inner_iterations_growth * (k - 1)
         interrupt = None
         if np.isfinite(opts.exchange_penetration) and (grew or k == 1):
-            # Only sinking deeper than the limit *and* than at the start counts.
-            limit = max(opts.exchange_penetration, closest.deepest_penetration(it.rotations, it.positions))
-
-            def interrupt(x: Iterate, limit=limit) -> str | None:
-                depth = closest.deepest_penetration(x.rotations, x.positions)
-                return f"a cloud point sank {depth:.3g} m deep" if depth > limit else None
+            start_depth = closest.deepest_penetration(it.rotations, it.positions)
+            interrupt = sinking_test(closest, mpcc, opts.exchange_penetration, start_depth,
+                                     opts.penetration_tolerance)
         # Fresh points that penetrate cannot be pushed out while the old active contacts
         # stay closed (the linearised complementarity pins them): that first plain QP
         # is infeasible, and proving it costs proxsuite its iteration cap.
@@ -364,6 +366,33 @@ def solve(
                 break
     return _result(problem, mpcc, it, index_sets, history, logs, closest, success, status, message,
                    time.perf_counter() - t_start, cloud)
+
+
+def sinking_test(closest: ClosestPoints, mpcc: InnerMPCC, limit: float, start_depth: float,
+                 held_tolerance: float) -> Callable[[Iterate], str | None]:
+    """The SQP ``interrupt`` that hands a sinking inner solve back to the oracle.
+
+    An iterate is handed back when some cloud point is deeper than ``limit`` (m) and
+    either deeper than at the start (``start_depth``: sinking further), or, from a start
+    that was deeper already, once the index points are out of the environment (none
+    deeper than ``held_tolerance``): the rest of the cloud is then sunk because the index
+    set cannot hold the object. Converging on instead (the plane_koala stand-in converged
+    1.1 cm deep) leaves the next outer iterations tens of elastic QPs to pull it out.
+    Returns the reason as a message, or None.
+    """
+    environment = mpcc.problem.environment
+
+    def interrupt(x: Iterate) -> str | None:
+        depth = closest.deepest_penetration(x.rotations, x.positions)
+        if depth <= limit:
+            return None
+        if depth > start_depth:
+            return f"a cloud point sank {depth:.3g} m deep"
+        if mpcc.layout.n_points and -environment.distance(mpcc.world_points(x)).min() > held_tolerance:
+            return None  # the index points are still being pushed out
+        return f"the index points are out but a cloud point is still {depth:.3g} m deep"
+
+    return interrupt
 
 
 def _ended_infeasible(sqp_res) -> bool:

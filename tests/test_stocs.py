@@ -114,6 +114,40 @@ def test_support_points_grow_the_sets_of_an_infeasible_inner_problem():
             assert list(a[: len(b)]) == list(b)
 
 
+def test_sinking_test_hands_back_deeper_sinking_or_a_held_index_set():
+    """The hand-back rule on a box pushed on the plane, the trajectory lowered by hand.
+
+    Limit 2 mm, start 6 mm deep: sinking 8 mm (deeper than the start) is handed back at
+    once; sinking 5 mm (shallower than the start) only when the index points are out of
+    the plane (a top-face point), not while they are still being pushed out (a bottom
+    corner); within the limit (1 mm) never."""
+    from stocs_pin.mpcc import InnerMPCC
+    from stocs_pin.oracle import ClosestPoints
+    from stocs_pin.stocs import sinking_test
+
+    task = load_builtin("box_push")
+    cloud, T = task.points, task.problem.n_steps
+    closest = ClosestPoints(cloud, task.problem.environment)
+
+    def lowered(mpcc, depth):
+        it = mpcc.initial_iterate()
+        it.positions[:, 2] -= depth
+        return it
+
+    for index_point, held in ((int(np.argmax(cloud[:, 2])), True), (int(np.argmin(cloud.sum(axis=1))), False)):
+        mpcc = InnerMPCC(task.problem, [cloud[[index_point]]] * T)
+        assert closest.deepest_penetration(*_poses(lowered(mpcc, 0.0))) < 1e-9  # rests on the plane
+        test = sinking_test(closest, mpcc, limit=2e-3, start_depth=6e-3, held_tolerance=1e-3)
+        assert "sank" in test(lowered(mpcc, 8e-3))
+        assert test(lowered(mpcc, 1e-3)) is None
+        reason = test(lowered(mpcc, 5e-3))
+        assert (reason is not None and "index points are out" in reason) if held else reason is None
+
+
+def _poses(it):
+    return it.rotations, it.positions
+
+
 def test_a_sinking_inner_solve_is_handed_back_to_the_oracle():
     """TAMVO's single point per step cannot hold the box: the first inner step sinks its
     other corners. With a 2 mm exchange depth the solve stops there and the oracle adds
