@@ -113,6 +113,12 @@ class ScholtesOptions:
 #: variables are below this fraction of the scaled violation.
 ELASTIC_RETRY_RATIO = 0.5
 
+#: During an elastic run, the plain QP is retried only when no index point is deeper
+#: inside the environment than this fraction of the object's size (its length scale).
+#: On plane_koala, retries with index points 1-5 mm deep all failed and those at most
+#: 0.1 mm deep solved (the object is 0.25 m across).
+PLAIN_RETRY_DEPTH = 1e-3
+
 #: Halvings of a step flagged by the caller's ``interrupt`` test before giving up on it.
 INTERRUPT_HALVINGS = 8
 
@@ -529,6 +535,12 @@ class SQPSolver:
             if not (np.all(np.isfinite(A.data)) and np.all(np.isfinite(C.data)) and np.all(np.isfinite(b))):
                 return Status.NUMERICAL_FAILURE, "non-finite Jacobian", it
             qp_time, solved = 0.0, False
+            if elastic_run and not go_elastic and mpcc.layout.n_points:
+                # While an index point is still inside the environment, the linearised
+                # complementarity pins the closed contacts and the plain QP that lifts it is
+                # infeasible (plane_koala: every such retry failed, at 4-5 s each).
+                depth = -float(mpcc.problem.environment.distance(mpcc.world_points(it)).min())
+                go_elastic = depth > PLAIN_RETRY_DEPTH * mpcc.length_scale
             tried_plain = not go_elastic
             if tried_plain:
                 results, qp_time, solved = self._solve_qp(sp.diags(weights).tocsc(), A, b, C, l_all, u_all)
