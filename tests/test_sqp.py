@@ -232,3 +232,60 @@ def test_options_are_validated():
         SQPOptions(stall_decrease=1.0)
     assert ScholtesOptions(eps_initial=1e-2, eps_min=1e-6, reduction=0.1).schedule() == pytest.approx(
         [1e-2, 1e-3, 1e-4, 1e-5, 1e-6])
+
+
+def sunk_box_problem(depth):
+    """The hovering box's push, but starting ``depth`` inside the plane (the plane is
+    raised to z = depth); the start may move 3 cm."""
+    start = pin.SE3(np.eye(3), np.array([0.5, 0.5, 0.0]))
+    goal = pin.SE3(np.eye(3), np.array([0.5, 0.7, depth]))
+    return TrajectoryProblem(HalfSpace(offset=depth), BODY, PUSHER, start, goal, n_steps=11,
+                             bounds=UNIT_BOX, start_tolerance=0.03)
+
+
+def plain_attempts_while_sunk(monkeypatch, depth, retry_depth):
+    """Solve the sunk box from start_elastic; return the result and the number of plain
+    QPs tried during an elastic run while an index point was deeper than 1e-3 of the size."""
+    import stocs_pin.sqp as sqp_module
+
+    monkeypatch.setattr(sqp_module, "PLAIN_RETRY_DEPTH", retry_depth)
+    pb = sunk_box_problem(depth)
+    mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
+    solver = SQPSolver(SQPOptions())
+    depths, calls = [], []
+    linearize, solve_qp = mpcc.linearize, solver._solve_qp
+
+    def recording_linearize(it, eps):
+        depths.append(-pb.environment.distance(mpcc.world_points(it)).min())
+        calls.append([])
+        return linearize(it, eps)
+
+    def recording_qp(H, A, b, C, l, u, last_resort=False):
+        calls[-1].append("elastic" if last_resort else "plain")
+        return solve_qp(H, A, b, C, l, u, last_resort)
+
+    monkeypatch.setattr(mpcc, "linearize", recording_linearize)
+    solver._solve_qp = recording_qp
+    res = solver.solve(mpcc, mpcc.initial_iterate(), start_elastic=True)
+    gate = 1e-3 * mpcc.length_scale
+    sunk_retries = sum(
+        1 for k in range(1, len(calls))
+        if "elastic" in calls[k - 1] and "plain" in calls[k] and depths[k] > gate
+    )
+    return mpcc, res, sunk_retries
+
+
+def test_plain_qp_is_not_retried_while_index_points_are_inside(monkeypatch):
+    # 4 cm deep with 3 cm of start relaxation, the corners cannot get out: without the
+    # gate the solver retries the plain QP 1 cm deep (infeasible: the closed contacts are
+    # pinned); with it, it does not, and the solve still ends unconverged (honestly).
+    _, ungated_res, ungated = plain_attempts_while_sunk(monkeypatch, 0.04, np.inf)
+    _, gated_res, gated = plain_attempts_while_sunk(monkeypatch, 0.04, 1e-3)
+    assert ungated >= 1 and gated == 0
+    assert not ungated_res.converged and not gated_res.converged
+    # 5 mm deep: one elastic QP lifts the corners out, and the plain QPs then converge.
+    mpcc, res, gated = plain_attempts_while_sunk(monkeypatch, 0.005, 1e-3)
+    assert res.status is Status.CONVERGED, res.message
+    assert res.log[0].qp_mode == "elastic" and res.log[-1].qp_mode == "plain"
+    f_res, m_res, _ = physics_residuals(mpcc, res.iterate)
+    assert f_res <= 1e-6 and m_res <= 1e-6
