@@ -324,6 +324,7 @@ class SQPSolver:
     def __init__(self, options: SQPOptions | None = None):
         self.options = options or SQPOptions()
         self._orders: dict = {}
+        self._column_steps = np.zeros(0, dtype=np.int64)  # time step of each variable
 
     # ------------------------------------------------------------------ merit
     def _violation(self, mpcc: InnerMPCC, it: Iterate, eps: float) -> tuple[float, float]:
@@ -343,18 +344,22 @@ class SQPSolver:
         """Fill-reducing order of the constraint rows, cached per sparsity pattern.
 
         proxsuite 0.8 orders its KKT matrix with Eigen's AMD, which moves every node without
-        a diagonal entry -- all constraint rows -- after the variables, so eliminating the
-        equality rows first makes the active inequality block dense (nnz(L) 1.6M instead of
-        ~20k on the box push). Passing all rows as inequalities in reverse Cuthill-McKee order
-        of ``B B^T`` keeps the factor sparse: about 10x faster per QP, same solution.
+        a diagonal entry -- all constraint rows -- after the variables, in the order given;
+        each change of the active set is then a rank-one update of the factor along the
+        elimination tree, and those updates are most of proxsuite's time. So the rows come
+        grouped by time step, each step's rows in reverse Cuthill-McKee order of their
+        ``B B^T``, and the rows coupling two steps (backward Euler) last: the tree's paths
+        then stay within one step and the few coupling rows. (All rows in one RCM order:
+        equality rows first made the active block dense, nnz(L) 1.6M instead of ~20k on
+        the box push; the step grouping halves the QP time again on dumped plane_koala and
+        plate_plate QPs, same solutions.) Columns past ``self._column_steps`` (elastic
+        variables, one row each) do not couple rows.
         """
         key = (B.shape, B.nnz, hash(B.indptr.tobytes()), hash(B.indices.tobytes()))
         if key not in self._orders:
-            pattern = B.copy()
-            pattern.data = np.ones_like(pattern.data)
             if len(self._orders) >= 4:  # plain and elastic patterns of the current layout
                 self._orders.clear()
-            self._orders[key] = reverse_cuthill_mckee((pattern @ pattern.T).tocsr(), symmetric_mode=True)
+            self._orders[key] = _step_grouped_order(B, self._column_steps)
         return self._orders[key]
 
     def _solve_qp(self, H, A, b, C, l, u, last_resort: bool = False):
@@ -501,6 +506,7 @@ class SQPSolver:
         # trades support force for a slow "sinking" velocity in the m v / dt term.
         weights[mpcc.motion_mask()] *= opts.motion_weight
         n = mpcc.layout.size
+        self._column_steps = np.searchsorted(mpcc.layout.step_base, np.arange(n), side="right") - 1
         used_here = 0
         go_elastic = elastic and run.start_elastic and run.used == 0
         merits: list[float] = []  # l1 merit before each QP of this stage
@@ -632,6 +638,38 @@ class SQPSolver:
             it = trial
             if reason:
                 return Status.INTERRUPTED, reason, it
+
+
+def _rcm(B: sp.csr_matrix) -> np.ndarray:
+    """Reverse Cuthill-McKee order of the rows of ``B`` (of the pattern of ``B B^T``)."""
+    pattern = B.copy()
+    pattern.data = np.ones_like(pattern.data)
+    return reverse_cuthill_mckee((pattern @ pattern.T).tocsr(), symmetric_mode=True)
+
+
+def _step_grouped_order(B: sp.csr_matrix, column_steps: np.ndarray) -> np.ndarray:
+    """Rows of each time step (RCM within the step), then the rows spanning several steps.
+
+    ``column_steps[j]`` is the step of variable ``j``; later columns are ignored. Without
+    step information (an empty array) this is the plain RCM order of all rows.
+    """
+    m = B.shape[0]
+    if len(column_steps) == 0:
+        return _rcm(B)
+    coo = B.tocoo()
+    own = coo.col < len(column_steps)
+    rows, steps = coo.row[own], column_steps[coo.col[own]]
+    first = np.full(m, np.iinfo(np.int64).max)
+    last = np.full(m, -1)
+    np.minimum.at(first, rows, steps)
+    np.maximum.at(last, rows, steps)
+    single = first == last
+    parts = []
+    for t in np.unique(first[single]):  # a handful of time steps
+        block = np.flatnonzero(single & (first == t))
+        parts.append(block[_rcm(B[block])])
+    parts.append(np.flatnonzero(~single))  # coupling rows (and any row without a step)
+    return np.concatenate(parts)
 
 
 def _elastic(weights, A, C, n_comp: int, penalty: float):
