@@ -21,8 +21,9 @@ closest-feasible mode is the last resort. The quadratic penalty leaves part of t
 violation in the elastic variables even when the linearisation is consistent, so elastic
 steps converge only linearly; the plain (Newton) QP is tried again as soon as the elastic
 variables carry less than half of the violation and no index point is inside the
-environment (``PLAIN_RETRY_DEPTH``), with exponential back-off after failed retries. A stage whose elastic QPs stop reducing the merit is stopped as locally
-infeasible, so that the STOCS loop can grow the index set instead.
+environment (``PLAIN_RETRY_DEPTH``), with exponential back-off after failed retries. A
+stage whose elastic QPs stop reducing the merit is stopped as locally infeasible, so that
+the STOCS loop can grow the index set instead.
 
 Complementarity ``0 <= a _|_ b >= 0`` is relaxed to ``a b <= eps`` (Scholtes) and eps is
 driven down a geometric schedule to ``eps_min``, each stage warm-started from the last.

@@ -18,12 +18,11 @@ Two additions to the paper's loop (both can be switched off in :class:`StocsOpti
 - **Hand-back on sinking.** When an accepted SQP step sinks some cloud point deeper than
   ``exchange_penetration`` (and deeper than at the start, or, from a deeper start, once
   the index points are out: :func:`sinking_test`), the inner solve stops and the oracle
-  sees that iterate (in
-  environments other than the half-space, the step is first shortened to stay within the
-  limit: past the medial surface of a thin part, contact normals point the wrong way): the
-  paper runs only a few NLP steps per outer iteration for the same reason, and without it
-  a small index set lets the object sink through the environment (11 cm for the koala
-  stand-in) before the oracle can react.
+  sees that iterate (in environments other than the half-space, the step is first
+  shortened to stay within the limit: past the medial surface of a thin part, contact
+  normals point the wrong way): the paper runs only a few NLP steps per outer iteration
+  for the same reason, and without it a small index set lets the object sink through the
+  environment (11 cm for the koala stand-in) before the oracle can react.
 """
 
 from __future__ import annotations
@@ -329,8 +328,9 @@ def solve(
         interrupt = None
         if np.isfinite(opts.exchange_penetration) and (grew or k == 1):
             start_depth = closest.deepest_penetration(it.rotations, it.positions)
+            # A shortened step cannot free the index points: the held rule needs full steps.
             interrupt = sinking_test(closest, mpcc, opts.exchange_penetration, start_depth,
-                                     opts.penetration_tolerance)
+                                     None if shorten_sinking else opts.penetration_tolerance)
         # Fresh points that penetrate cannot be pushed out while the old active contacts
         # stay closed (the linearised complementarity pins them): that first plain QP
         # is infeasible, and proving it costs proxsuite its iteration cap.
@@ -369,15 +369,17 @@ def solve(
 
 
 def sinking_test(closest: ClosestPoints, mpcc: InnerMPCC, limit: float, start_depth: float,
-                 held_tolerance: float) -> Callable[[Iterate], str | None]:
+                 held_tolerance: float | None) -> Callable[[Iterate], str | None]:
     """The SQP ``interrupt`` that hands a sinking inner solve back to the oracle.
 
     An iterate is handed back when some cloud point is deeper than ``limit`` (m) and
     either deeper than at the start (``start_depth``: sinking further), or, from a start
     that was deeper already, once the index points are out of the environment (none
-    deeper than ``held_tolerance``): the rest of the cloud is then sunk because the index
-    set cannot hold the object. Converging on instead (the plane_koala stand-in converged
-    1.1 cm deep) leaves the next outer iterations tens of elastic QPs to pull it out.
+    deeper than ``held_tolerance``; None: this second rule is off): the rest of the cloud
+    is then sunk because the index set cannot hold the object. Converging on instead (the
+    plane_koala stand-in converged 1.1 cm deep) leaves the next outer iterations tens of
+    elastic QPs to pull it out. The loop turns the second rule off where flagged steps
+    are shortened (off the half-space): a shortened step would not free the index points.
     Returns the reason as a message, or None.
     """
     environment = mpcc.problem.environment
@@ -388,6 +390,8 @@ def sinking_test(closest: ClosestPoints, mpcc: InnerMPCC, limit: float, start_de
             return None
         if depth > start_depth:
             return f"a cloud point sank {depth:.3g} m deep"
+        if held_tolerance is None:
+            return None
         if mpcc.layout.n_points and -environment.distance(mpcc.world_points(x)).min() > held_tolerance:
             return None  # the index points are still being pushed out
         return f"the index points are out but a cloud point is still {depth:.3g} m deep"

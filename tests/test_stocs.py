@@ -142,6 +142,8 @@ def test_sinking_test_hands_back_deeper_sinking_or_a_held_index_set():
         assert test(lowered(mpcc, 1e-3)) is None
         reason = test(lowered(mpcc, 5e-3))
         assert (reason is not None and "index points are out" in reason) if held else reason is None
+        no_held_rule = sinking_test(closest, mpcc, limit=2e-3, start_depth=6e-3, held_tolerance=None)
+        assert no_held_rule(lowered(mpcc, 5e-3)) is None and "sank" in no_held_rule(lowered(mpcc, 8e-3))
 
 
 def _poses(it):
