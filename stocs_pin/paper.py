@@ -83,8 +83,8 @@ pose are projected onto its surface (the koala's goal pose sinks the blob 3.9 mm
 the plane: flattened, it gets a contact patch under its centre of mass; without it,
 neither stand-in could rest at its goal, ``tools/check_rest_poses.py``). The robot
 contact points are then projected onto the stand-in's surface (closest surface point;
-inward normal = minus the outward face normal there). :attr:`PaperTask.stand_in` is True and
-the notes give the shift and the projection distances.
+inward normal = minus the outward face normal there). :attr:`PaperTask.stand_in` is
+True and the notes give the shift and the projection distances.
 
 Validation
 ----------
@@ -94,8 +94,8 @@ signed distance at each is stored in :attr:`PaperTask.start_check` /
 (``ok`` False and a note), never fixed.
 
 Public API: :func:`load_paper_tasks`, :func:`read_tasks_json`, :class:`PaperTask`,
-:class:`PaperRow`, :class:`PoseCheck`, :class:`StandIn`, :class:`PaperTaskError`, :func:`closest_points_on_mesh`,
-:data:`PAPER_TABLE_I`, :data:`TABLE_I_ORACLES`, :data:`DEFAULT_MODELS_DIR`.
+:class:`PaperRow`, :class:`PoseCheck`, :class:`StandIn`, :class:`PaperTaskError`,
+:func:`closest_points_on_mesh`, :data:`PAPER_TABLE_I`, :data:`TABLE_I_ORACLES`, :data:`DEFAULT_MODELS_DIR`.
 """
 
 from __future__ import annotations
@@ -104,9 +104,9 @@ import difflib
 import json
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -129,6 +129,7 @@ __all__ = [
     "PaperTask",
     "PaperTaskError",
     "PoseCheck",
+    "StandIn",
     "closest_points_on_mesh",
     "load_paper_tasks",
     "read_tasks_json",
@@ -164,6 +165,7 @@ PAPER_TABLE_I = {
 QUATERNION_TOLERANCE = 1e-5
 #: Smallest penetration tolerance of the start/goal check, m (absorbs round-off).
 MIN_PENETRATION_TOLERANCE = 1e-6
+
 
 @dataclass(frozen=True)
 class StandIn:
