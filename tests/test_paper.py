@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import copy
 import csv
-import importlib.util
 import json
 import os
 from pathlib import Path
@@ -310,7 +309,7 @@ def test_paper_stand_ins(paper_tasks):
 
 
 @needs_paper
-def test_paper_stand_ins_can_rest_at_start_and_goal(paper_tasks):
+def test_paper_stand_ins_can_rest_at_start_and_goal(paper_tasks, load_tool):
     """The file's poses are rest poses of the real objects: the fitted stand-ins rest there.
 
     Independent check: the static-rest LP of tools/check_rest_poses.py at the file's own
@@ -318,10 +317,7 @@ def test_paper_stand_ins_can_rest_at_start_and_goal(paper_tasks):
     and the basket's goal on the shelf leave 1.6e-2 N and 7.2e-2 N unbalanced even at the
     best rotation inside the relaxation.
     """
-    spec = importlib.util.spec_from_file_location(
-        "check_rest_poses", Path(__file__).resolve().parents[1] / "tools" / "check_rest_poses.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = load_tool("check_rest_poses")
     for name in sorted(STAND_INS):
         p = paper_tasks[name]
         assert p.start_check.ok and p.goal_check.ok, name

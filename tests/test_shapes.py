@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-
 import numpy as np
 import pytest
 
@@ -104,19 +101,8 @@ def test_polygon_triangulation_rejects_clockwise():
         shapes.extrude_polygon([[0, 0], [0, 1], [1, 1], [1, 0]], 1.0)
 
 
-def _make_models_module(repo_root):
-    spec = importlib.util.spec_from_file_location("make_models", repo_root / "tools/make_models.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve annotations through sys.modules
-    try:
-        spec.loader.exec_module(module)
-    finally:
-        sys.modules.pop(spec.name, None)
-    return module
-
-
-def test_shipped_models_are_up_to_date_small_and_closed(tmp_path, repo_root):
-    make_models = _make_models_module(repo_root)
+def test_shipped_models_are_up_to_date_small_and_closed(tmp_path, repo_root, load_tool):
+    make_models = load_tool("make_models")
     fresh = make_models.write_models(tmp_path)
     for path in fresh:
         committed = repo_root / "models" / path.relative_to(tmp_path)

@@ -1,25 +1,13 @@
 """The diagnostic tools: the static-rest LP of tools/check_rest_poses.py."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pinocchio as pin
 
 from stocs_pin.geometry.sdf import HalfSpace
 from stocs_pin.problem import RigidObject, TrajectoryProblem
 
-ROOT = Path(__file__).resolve().parents[1]
 
-
-def load_tool(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "tools" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_rest_lp_holds_a_flat_box_and_not_one_on_its_edge():
+def test_rest_lp_holds_a_flat_box_and_not_one_on_its_edge(load_tool):
     tool = load_tool("check_rest_poses")
     side, m = 0.1, 0.5
     g = np.linspace(-side / 2, side / 2, 11)
