@@ -460,6 +460,13 @@ class InnerMPCC:
         R = it.rotations[L.point_step]
         return it.positions[L.point_step] + np.einsum("nij,nj->ni", R, self.points)
 
+    def index_penetration(self, it: Iterate) -> float:
+        """Deepest penetration of the index points into the environment at ``it``, m
+        (``max(0, -min phi)``; 0 without index points)."""
+        if not self.layout.n_points:
+            return 0.0
+        return max(0.0, -float(self.problem.environment.distance(self.world_points(it)).min()))
+
     def refresh_frames(self, it: Iterate) -> None:
         """Re-evaluate each index point's contact normal and pyramid edges at ``it``."""
         if not self.layout.n_points:

@@ -306,11 +306,8 @@ def residuals(mpcc: InnerMPCC, it: Iterate, eps: float) -> Residuals:
     comp = float(np.max(z[ca] * z[cb])) if len(ca) else 0.0
     n_comp = len(ca)
     other = np.maximum(cin[n_comp:] - hi[n_comp:], lo[n_comp:] - cin[n_comp:])
-    pen = 0.0
-    if L.n_points:
-        pen = float(max(0.0, -mpcc.problem.environment.distance(mpcc.world_points(it)).min()))
     return Residuals(
-        penetration=pen,
+        penetration=mpcc.index_penetration(it),
         complementarity=comp,
         balance_force=float(bal[:, :3].max()),
         balance_torque=float(bal[:, 3:].max()),
@@ -542,12 +539,11 @@ class SQPSolver:
             if not (np.all(np.isfinite(A.data)) and np.all(np.isfinite(C.data)) and np.all(np.isfinite(b))):
                 return Status.NUMERICAL_FAILURE, "non-finite Jacobian", it
             qp_time, solved = 0.0, False
-            if elastic_run and not go_elastic and mpcc.layout.n_points:
+            if elastic_run and not go_elastic:
                 # While an index point is still inside the environment, the linearised
                 # complementarity pins the closed contacts and the plain QP that lifts it is
                 # infeasible (plane_koala: every such retry failed, at 4-5 s each).
-                depth = -float(mpcc.problem.environment.distance(mpcc.world_points(it)).min())
-                go_elastic = depth > PLAIN_RETRY_DEPTH * mpcc.length_scale
+                go_elastic = mpcc.index_penetration(it) > PLAIN_RETRY_DEPTH * mpcc.length_scale
             tried_plain = not go_elastic
             if tried_plain:
                 results, qp_time, solved = self._solve_qp(sp.diags(weights).tocsc(), A, b, C, l_all, u_all)

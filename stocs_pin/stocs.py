@@ -334,8 +334,7 @@ def solve(
         # Fresh points that penetrate cannot be pushed out while the old active contacts
         # stay closed (the linearised complementarity pins them): that first plain QP
         # is infeasible, and proving it costs proxsuite its iteration cap.
-        start_elastic = bool(grew and k > 1 and mpcc.layout.n_points
-                             and problem.environment.distance(mpcc.world_points(it)).min() < 0.0)
+        start_elastic = bool(grew and k > 1 and mpcc.index_penetration(it) > 0.0)
         sqp_res = solver.solve(mpcc, it, max_iterations=budget, interrupt=interrupt,
                                shorten_interrupted=shorten_sinking, start_elastic=start_elastic)
         if sqp_res.status is Status.NUMERICAL_FAILURE:
@@ -382,8 +381,6 @@ def sinking_test(closest: ClosestPoints, mpcc: InnerMPCC, limit: float, start_de
     are shortened (off the half-space): a shortened step would not free the index points.
     Returns the reason as a message, or None.
     """
-    environment = mpcc.problem.environment
-
     def interrupt(x: Iterate) -> str | None:
         depth = closest.deepest_penetration(x.rotations, x.positions)
         if depth <= limit:
@@ -392,7 +389,7 @@ def sinking_test(closest: ClosestPoints, mpcc: InnerMPCC, limit: float, start_de
             return f"a cloud point sank {depth:.3g} m deep"
         if held_tolerance is None:
             return None
-        if mpcc.layout.n_points and -environment.distance(mpcc.world_points(x)).min() > held_tolerance:
+        if mpcc.index_penetration(x) > held_tolerance:
             return None  # the index points are still being pushed out
         return f"the index points are out but a cloud point is still {depth:.3g} m deep"
 
