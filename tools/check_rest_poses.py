@@ -26,7 +26,7 @@ import pinocchio as pin
 from scipy.optimize import linprog
 
 from stocs_pin.mpcc import pyramid_edges
-from stocs_pin.paper import PaperTaskError, load_paper_tasks
+from stocs_pin.paper import DEFAULT_MODELS_DIR, PaperTaskError, load_paper_tasks
 
 #: Near-contact points used per pose at most (a random subset beyond that keeps the LP small).
 MAX_POINTS = 3000
@@ -67,7 +67,8 @@ def rest_residual(problem, cloud: np.ndarray, rotation: np.ndarray, position: np
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--models", default=None, help="folder with tasks.json (default: the paper's)")
+    parser.add_argument("--models", default=str(DEFAULT_MODELS_DIR),
+                        help="folder with tasks.json (default: the paper's)")
     parser.add_argument("--tasks", default=None, help="comma-separated task names (default: all)")
     parser.add_argument("--band", type=float, default=3e-4,
                         help="largest distance of a contact point, m (default 3e-4: complementarity "
@@ -79,7 +80,7 @@ def main(argv=None) -> int:
         return 2
     names = [n.strip() for n in args.tasks.split(",")] if args.tasks else None
     try:
-        tasks = load_paper_tasks(args.models, names) if args.models else load_paper_tasks(names=names)
+        tasks = load_paper_tasks(args.models, names)
     except (PaperTaskError, ValueError, OSError) as exc:
         print(f"check_rest_poses: error: {exc}", file=sys.stderr)
         return 2
