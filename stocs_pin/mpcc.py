@@ -63,22 +63,59 @@ def skew(v: np.ndarray) -> np.ndarray:
     return out
 
 
-def tangent_basis(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+#: Added to ``|n|`` before choosing a tangent basis's helper axis (the world axis least
+#: aligned with the normal). Axis-aligned normals, the common case of floors, walls and
+#: shelf boards, tie between two axes; a baked grid's gradient breaks such ties by its
+#: rounding noise (1e-14), differently for every point and iterate, and the pyramid edges
+#: then turned by 90 deg between linearisations (the board A/B: a box on a flat mesh board
+#: failed to balance, on the same board as a primitive it solved). The bias breaks them
+#: the same way always and moves the switch to normals far from any axis.
+HELPER_BIAS = np.array([0.0, 0.1, 0.2])
+#: A point keeps its helper axis while the normal stays this far from it (|n . h| below):
+#: the edges then turn continuously with the normal within an inner solve, on curved
+#: environments too.
+HELPER_KEEP = 0.8
+
+
+def helper_axes(normals: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
+    """Index (0, 1, 2) of the world helper axis of each normal's tangent basis, (n,) int.
+
+    ``previous`` (n,) holds each point's earlier choice (-1: none); it is kept while
+    ``|n . e_previous| < HELPER_KEEP``, so that a point's pyramid edges never jump between
+    linearisations. A fresh choice is the axis least aligned with n, ties broken by
+    :data:`HELPER_BIAS`.
+    """
+    n = np.asarray(normals)
+    choice = np.argmin(np.abs(n) + HELPER_BIAS, axis=1)
+    if previous is not None and len(previous):
+        prev = np.asarray(previous, dtype=np.int64)
+        safe = np.clip(prev, 0, 2)
+        keep = (prev >= 0) & (np.abs(n[np.arange(n.shape[0]), safe]) < HELPER_KEEP)
+        choice = np.where(keep, prev, choice)
+    return choice
+
+
+def _helper_vectors(normals: np.ndarray, helper: np.ndarray | None) -> np.ndarray:
+    axes = helper_axes(normals) if helper is None else np.asarray(helper, dtype=np.int64)
+    out = np.zeros_like(normals)
+    out[np.arange(normals.shape[0]), axes] = 1.0
+    return out
+
+
+def tangent_basis(normals: np.ndarray, helper: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Two unit tangents ``(t1, t2)`` with ``(t1, t2, n)`` right-handed, for (n, 3) normals.
 
-    The helper axis is the world axis least aligned with n, so the basis is smooth except
-    where that choice switches.
+    ``t1 = normalise(h x n)`` with ``h`` the world axis of :func:`helper_axes` (or the
+    given ``helper`` indices), so the basis is smooth as long as the helper is held.
     """
     n = normals
-    helper = np.zeros_like(n)
-    helper[np.arange(n.shape[0]), np.argmin(np.abs(n), axis=1)] = 1.0
-    t1 = np.cross(helper, n)
+    t1 = np.cross(_helper_vectors(n, helper), n)
     t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
     return t1, np.cross(n, t1)
 
 
 def frame_derivatives(normals: np.ndarray, grad_norm: np.ndarray, hessian: np.ndarray,
-                      n_edges: int) -> tuple[np.ndarray, np.ndarray]:
+                      n_edges: int, helper: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """How the unit normal and the pyramid edges turn with the contact point.
 
     With ``n = g / |g|``: ``dn/dp = (I - n n^T) H / |g|``; the edges follow through the
@@ -88,8 +125,7 @@ def frame_derivatives(normals: np.ndarray, grad_norm: np.ndarray, hessian: np.nd
     n = normals
     eye = np.eye(3)
     dn = (eye - n[:, :, None] * n[:, None, :]) @ hessian / grad_norm[:, None, None]
-    helper = np.zeros_like(n)
-    helper[np.arange(n.shape[0]), np.argmin(np.abs(n), axis=1)] = 1.0
+    helper = _helper_vectors(n, helper)
     u = np.cross(helper, n)
     nu = np.linalg.norm(u, axis=1)
     t1 = u / nu[:, None]
@@ -100,9 +136,11 @@ def frame_derivatives(normals: np.ndarray, grad_norm: np.ndarray, hessian: np.nd
     return dn, dd_dn @ dn[:, None]
 
 
-def pyramid_edges(normals: np.ndarray, n_edges: int) -> np.ndarray:
-    """Unit friction-pyramid edge directions, evenly spaced in the tangent plane: (n, k, 3)."""
-    t1, t2 = tangent_basis(normals)
+def pyramid_edges(normals: np.ndarray, n_edges: int, helper: np.ndarray | None = None) -> np.ndarray:
+    """Unit friction-pyramid edge directions, evenly spaced in the tangent plane: (n, k, 3).
+
+    ``helper``: the helper axes of :func:`tangent_basis` (default: chosen afresh)."""
+    t1, t2 = tangent_basis(normals, helper)
     angles = 2.0 * np.pi * np.arange(n_edges) / n_edges
     return np.cos(angles)[None, :, None] * t1[:, None, :] + np.sin(angles)[None, :, None] * t2[:, None, :]
 
@@ -299,6 +337,9 @@ class InnerMPCC:
         self.fixed_zero: np.ndarray | None = None  # boolean mask, set while polishing
         self.normals = np.zeros((self.layout.n_points, 3))
         self.normals[:, 2] = 1.0
+        # Each point's tangent-basis helper axis, chosen at its first frame refresh and then
+        # held (helper_axes): part of the workspace, carried over by transfer().
+        self.helper_axis = np.full(self.layout.n_points, -1, dtype=np.int64)
         self.edges = pyramid_edges(self.normals, k)
         self.dnormals = np.zeros((self.layout.n_points, 3, 3))
         self.dedges = np.zeros((self.layout.n_points, k, 3, 3))
@@ -443,6 +484,7 @@ class InnerMPCC:
                 raise ValueError("the new index set must extend the old one by appending points")
             rng = np.arange(Lo.point_size)
             new.values[L.point_base[mapped][:, None] + rng] = it.values[Lo.point_base[:, None] + rng]
+            self.helper_axis[mapped] = old.helper_axis
         fresh = np.setdiff1d(np.arange(L.n_points), mapped)
         # At a step without any contact force yet, the fresh points share the weight. With
         # lambda = 0 and a gap phi > 0, the linearised complementarity lambda phi <= eps
@@ -478,12 +520,13 @@ class InnerMPCC:
         bad = norm[:, 0] < 1e-12
         grad = np.where(bad[:, None], np.array([0.0, 0.0, 1.0]), grad / np.maximum(norm, 1e-12))
         self.normals = grad
-        self.edges = pyramid_edges(grad, self.problem.friction_edges)
+        self.helper_axis = helper_axes(grad, self.helper_axis)
+        self.edges = pyramid_edges(grad, self.problem.friction_edges, self.helper_axis)
         if self.frame_derivatives:
             hess = env.hessian(world)
             hess[bad] = 0.0
             self.dnormals, self.dedges = frame_derivatives(grad, np.maximum(norm[:, 0], 1e-12), hess,
-                                                           self.problem.friction_edges)
+                                                           self.problem.friction_edges, self.helper_axis)
 
     def reset_slacks(self, it: Iterate, which: np.ndarray) -> None:
         """Set the slacks of points ``which`` to their defining expressions, clipped at 0."""
