@@ -507,7 +507,7 @@ class InnerMPCC:
         (``max(0, -min phi)``; 0 without index points)."""
         if not self.layout.n_points:
             return 0.0
-        return max(0.0, -float(self.problem.environment.distance(self.world_points(it)).min()))
+        return max(0.0, -float(self.problem.environment.evaluate_exact(self.world_points(it))[0].min()))
 
     def refresh_frames(self, it: Iterate) -> None:
         """Re-evaluate each index point's contact normal and pyramid edges at ``it``."""
@@ -515,7 +515,7 @@ class InnerMPCC:
             return
         env = self.problem.environment
         world = self.world_points(it)
-        _, grad = env.evaluate(world)
+        _, grad = env.evaluate_exact(world)
         norm = np.linalg.norm(grad, axis=1, keepdims=True)
         bad = norm[:, 0] < 1e-12
         grad = np.where(bad[:, None], np.array([0.0, 0.0, 1.0]), grad / np.maximum(norm, 1e-12))
@@ -571,7 +571,7 @@ class InnerMPCC:
         L, pb = self.layout, self.problem
         z = it.values
         if phi is None:
-            phi = pb.environment.distance(self.world_points(it))
+            phi = pb.environment.evaluate_exact(self.world_points(it))[0]
         cone = pb.friction * z[L.point(L.LAM_N)] - z[L.point(L.LAM_F)].sum(axis=1)
         slip = None
         if L.sliding:
@@ -731,7 +731,7 @@ class InnerMPCC:
 
         # ---------------- slack definitions (per point)
         if N:
-            phi, grad = pb.environment.evaluate(self.world_points(it))
+            phi, grad = pb.environment.evaluate_exact(self.world_points(it))
             _, cone_def, slip_def = self._slack_definitions(it, phi)
             R, Ry = self._point_quantities(it)
             # s_phi - phi = 0

@@ -931,6 +931,7 @@ def _environment(node: _Node, folder: Path, env_cache: dict, cache_dir):
                                    cache_dir=cache_dir)
         except ValueError as exc:
             node.fail(f"{node.key('mesh')} cannot be baked to a grid SDF: {exc}")
+        sdf.attach_mesh(world.vertices, world.faces)  # exact distances for the index points
         info = sdf.info
         extra = ""
         if info is not None and (info.capped_holes or info.flipped_parts):

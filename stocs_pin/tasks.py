@@ -614,6 +614,7 @@ def _environment_part(reader: _Reader, kind: str, base: Path, cache_dir) -> Envi
         sdf = GridSDF.from_mesh(mesh, resolution, margin=margin, bounds=clip, cache_dir=cache_dir)
     except ValueError as exc:
         reader.key_error("mesh", f"cannot be baked to a grid SDF: {exc}")
+    sdf.attach_mesh(mesh.vertices, mesh.faces)  # exact distances for the index points
     return EnvironmentPart(kind, sdf, mesh)
 
 

@@ -86,7 +86,7 @@ def check(problem: TrajectoryProblem, result, cloud: np.ndarray, chunk: int = 20
         if len(p):
             F[t] += f.sum(axis=0)
             M[t] += np.cross(p - com[t], f).sum(axis=0)
-            phi, grad = env.evaluate(p)
+            phi, grad = env.evaluate_exact(p)  # the contact points' exact distances and normals
             n = grad / np.linalg.norm(grad, axis=1, keepdims=True)
             fn = np.einsum("nj,nj->n", f, n)
             ft = np.linalg.norm(f - fn[:, None] * n, axis=1)

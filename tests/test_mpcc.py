@@ -152,3 +152,37 @@ def test_bad_input_is_reported():
     with pytest.raises(ValueError, match="outside bounds.position"):
         TrajectoryProblem(HalfSpace(), pb.body, None, pin.SE3(np.eye(3), np.array([9.0, 0, 0])),
                           pb.goal, bounds=pb.bounds)
+
+
+def test_pyramid_edges_do_not_jump_with_gradient_noise():
+    """A baked grid's gradient on a flat face is (eps1, eps2, 1) with |eps| ~ 1e-14: the
+    edges must not depend on which of eps1, eps2 is smaller (they turned by 90 deg)."""
+    from stocs_pin.mpcc import helper_axes
+
+    rng = np.random.default_rng(0)
+    for axis in range(3):
+        exact = np.zeros((200, 3))
+        exact[:, axis] = rng.choice([-1.0, 1.0], 200)
+        noisy = exact + rng.normal(0.0, 1e-14, exact.shape)
+        noisy /= np.linalg.norm(noisy, axis=1, keepdims=True)
+        np.testing.assert_allclose(pyramid_edges(noisy, 6), pyramid_edges(exact, 6), atol=1e-12)
+        assert len(np.unique(helper_axes(noisy))) == 1
+
+
+def test_held_helper_axis_turns_edges_continuously():
+    """Turning a normal by 40 deg from +z towards +x and +y in small increments, the edges
+    turn by about the same small angle at every step when each point keeps its helper."""
+    from stocs_pin.mpcc import helper_axes
+
+    angles = np.radians(np.linspace(0.0, 40.0, 401))
+    directions = np.array([[1.0, 0.0], [0.0, 1.0], [np.sqrt(0.5), np.sqrt(0.5)]])
+    held = None
+    previous = None
+    for a in angles:
+        n = np.column_stack([np.sin(a) * directions[:, 0], np.sin(a) * directions[:, 1],
+                             np.full(3, np.cos(a))])
+        held = helper_axes(n, held)
+        edges = pyramid_edges(n, 6, held)
+        if previous is not None:
+            assert np.abs(edges - previous).max() < 5 * (angles[1] - angles[0])
+        previous = edges

@@ -186,6 +186,35 @@ class GridSDF(SignedDistanceField):
         self._strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], dtype=np.intp)
         self.info = info
         self._lipschitz = _grid_lipschitz(vals, h)
+        self.exact = None  # MeshDistance of the baked mesh, set by attach_mesh()
+
+    def attach_mesh(self, vertices, faces) -> GridSDF:
+        """Give :meth:`evaluate_exact` the mesh this grid was baked from (world frame).
+
+        Returns self. Without it, :meth:`evaluate_exact` is the interpolation.
+        """
+        from .exact import MeshDistance
+
+        self.exact = MeshDistance(vertices, faces)
+        return self
+
+    def evaluate_exact(self, points):
+        """Exact signed distance to the attached mesh (:mod:`stocs_pin.geometry.exact`),
+        with the grid as sign oracle away from the surface; the interpolation if no mesh
+        is attached or beyond the grid's box (where the bake's extrapolation applies)."""
+        p = as_points(points)
+        phi, grad = self._interpolate(p, True)
+        if self.exact is None or not len(p):
+            return phi, grad
+        inside_box = np.all((p >= self.origin) & (p <= self.upper), axis=1)
+        if not inside_box.any():
+            return phi, grad
+        rows = np.flatnonzero(inside_box)
+        sure = 2.0 * np.sqrt(3.0) * self.resolution
+        ephi, egrad = self.exact.signed(p[rows], phi[rows], grad[rows], sure)
+        phi, grad = phi.copy(), grad.copy()
+        phi[rows], grad[rows] = ephi, egrad
+        return phi, grad
 
     # ------------------------------------------------------------------ properties
     @property

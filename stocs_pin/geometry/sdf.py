@@ -114,6 +114,14 @@ class SignedDistanceField(abc.ABC):
         """Return ``phi`` only, shape (n,). Subclasses may override with a cheaper path."""
         return self.evaluate(points)[0]
 
+    def evaluate_exact(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(phi, grad)`` as exact as the field knows its geometry: what the inner problem
+        uses for its index points. Primitives are exact already; a baked grid with its mesh
+        attached answers with exact point-to-mesh distances
+        (:meth:`~stocs_pin.geometry.grid.GridSDF.evaluate_exact`), while :meth:`evaluate`
+        stays the fast broad phase over dense clouds."""
+        return self.evaluate(points)
+
     def __call__(self, points: np.ndarray) -> np.ndarray:
         return self.distance(points)
 
@@ -379,8 +387,14 @@ class Union(SignedDistanceField):
         return np.min(np.stack([part.distance(p) for part in self.parts]), axis=0)
 
     def evaluate(self, points):
+        return self._min_of(points, exact=False)
+
+    def evaluate_exact(self, points):
+        return self._min_of(points, exact=True)
+
+    def _min_of(self, points, exact: bool):
         p = as_points(points)
-        results = [part.evaluate(p) for part in self.parts]
+        results = [part.evaluate_exact(p) if exact else part.evaluate(p) for part in self.parts]
         phis = np.stack([r[0] for r in results])  # (k, n)
         grads = np.stack([r[1] for r in results])  # (k, n, 3)
         k = phis.argmin(axis=0)

@@ -1,0 +1,158 @@
+"""Exact point-to-mesh distances for the points the inner problem constrains (Coal).
+
+A baked grid (:class:`~stocs_pin.geometry.grid.GridSDF`) is the broad phase over the dense
+object cloud: one trilinear lookup per point. Its values are exact on planar faces but
+fall below the true distance near concave edges (by up to about a quarter cell), and its
+gradient there interpolates the two faces' normals. The index points of the inner problem,
+a few hundred at most, get exact values and normals instead: :class:`MeshDistance` asks
+Coal for the nearest point on the mesh (a BVH model, ``coal.BVHModelOBBRSS``, against a
+zero-radius sphere at the point). Coal has no batched point query, so this is one C++ call
+per point: about 8-14 us each here (``python tools/bench_geometry.py --exact``), under
+3 ms for 200 index points. A vectorised numpy alternative (KD-tree over bisected
+triangles, exact closest points on candidates) gave the same distances but took 17-19
+us per point plus 0.4-0.6 s to build, so Coal it is.
+
+The sign of the exact distance near the surface comes from the angle-weighted pseudo-normal
+of the nearest feature (face, edge or vertex; Baerentzen and Aanaes 2005), exact for
+closed consistently oriented meshes; each pseudo-normal is oriented to agree with the
+grid's gradient, so that the inside-out parts of open scans (which the grid code
+flipped) give the right sign too. Away from the surface (``|phi_grid| > sure``) the grid's
+sign is used. The gradient is ``sign (p - q) / |p - q|`` (``q`` the nearest point), or
+the pseudo-normal where ``p`` lies on the surface.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["MeshDistance", "pseudo_normals"]
+
+#: Barycentric coordinate below which the nearest point counts as on an edge / vertex.
+FEATURE_TOLERANCE = 1e-9
+
+
+def pseudo_normals(vertices: np.ndarray, faces: np.ndarray):
+    """Face normals (m, 3), edge pseudo-normals per face edge (m, 3, 3) and angle-weighted
+    vertex pseudo-normals (n, 3), all unit (zero for degenerate features).
+
+    Edge ``e`` of face ``f`` runs from corner ``e`` to corner ``e + 1``; its pseudo-normal
+    is the sum of the normals of the faces sharing it.
+    """
+    v, f = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+    tri = v[f]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal = _unit(normal)
+    # Angle-weighted vertex normals.
+    angles = np.empty((len(f), 3))
+    for k in range(3):  # the three corners, each vectorised over faces
+        u = _unit(tri[:, (k + 1) % 3] - tri[:, k])
+        w = _unit(tri[:, (k + 2) % 3] - tri[:, k])
+        angles[:, k] = np.arccos(np.clip(np.einsum("ij,ij->i", u, w), -1.0, 1.0))
+    vertex = np.zeros_like(v)
+    np.add.at(vertex, f.ravel(), (angles[:, :, None] * normal[:, None, :]).reshape(-1, 3))
+    vertex = _unit(vertex)
+    # Edge normals: the faces on each undirected edge.
+    a, b = f, np.roll(f, -1, axis=1)
+    key = np.minimum(a, b) * len(v) + np.maximum(a, b)
+    uniq, inverse = np.unique(key.ravel(), return_inverse=True)
+    summed = np.zeros((len(uniq), 3))
+    np.add.at(summed, inverse, np.repeat(normal, 3, axis=0))
+    edge = _unit(summed)[inverse].reshape(len(f), 3, 3)
+    return normal, edge, vertex
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(x, axis=-1, keepdims=True)
+    return np.where(n > 0, x / np.where(n > 0, n, 1.0), 0.0)
+
+
+class MeshDistance:
+    """Exact nearest points from batches of points to a fixed triangle mesh (world frame).
+
+    Args:
+        vertices: (n, 3) world vertices, m.
+        faces: (m, 3) vertex indices, counter-clockwise seen from outside where known.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        import coal
+
+        v = np.ascontiguousarray(vertices, dtype=np.float64)
+        f = np.ascontiguousarray(faces, dtype=np.int64)
+        if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or not len(f):
+            raise ValueError(f"MeshDistance needs (n, 3) vertices and (m, 3) faces, got {v.shape}, {f.shape}")
+        self.vertices, self.faces = v, f
+        self.bvh = coal.BVHModelOBBRSS()
+        self.bvh.beginModel(len(f), len(v))
+        self.bvh.addVertices(v)
+        self.bvh.addTriangles(f)
+        self.bvh.endModel()
+        self.face_normals, self.edge_normals, self.vertex_normals = pseudo_normals(v, f)
+        self._coal = coal
+        self._point = coal.Sphere(0.0)
+        self._request = coal.DistanceRequest()
+        self._identity = coal.Transform3s()
+
+    def nearest(self, points: np.ndarray):
+        """``(distance (n,), nearest point (n, 3), pseudo-normal of its feature (n, 3))``."""
+        coal = self._coal
+        p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        n = len(p)
+        q = np.empty((n, 3))
+        tri = np.empty(n, dtype=np.int64)
+        placement = coal.Transform3s()
+        # One Coal BVH query per point (Coal has no batched point query; C++ does the work).
+        for i in range(n):
+            placement.setTranslation(p[i])
+            res = coal.DistanceResult()
+            coal.distance(self.bvh, self._identity, self._point, placement, self._request, res)
+            q[i] = res.getNearestPoint1()
+            tri[i] = res.b1
+        d = np.linalg.norm(p - q, axis=1)
+        return d, q, self._feature_normals(q, tri)
+
+    def _feature_normals(self, q: np.ndarray, tri: np.ndarray) -> np.ndarray:
+        corners = self.vertices[self.faces[tri]]  # (n, 3, 3)
+        a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
+        n = np.cross(b - a, c - a)
+        area2 = np.einsum("ij,ij->i", n, n)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            bary = np.stack([
+                np.einsum("ij,ij->i", np.cross(c - b, q - b), n),
+                np.einsum("ij,ij->i", np.cross(a - c, q - c), n),
+                np.einsum("ij,ij->i", np.cross(b - a, q - a), n),
+            ], axis=1) / area2[:, None]
+        bary = np.nan_to_num(bary)
+        small = bary <= FEATURE_TOLERANCE
+        out = self.face_normals[tri].copy()
+        # On an edge: the coordinate of the opposite corner vanishes (edge k+1 -> k+2 is
+        # opposite corner k, i.e. edge index (k + 1) % 3).
+        on_edge = small.sum(axis=1) == 1
+        if on_edge.any():
+            k = np.argmax(small[on_edge], axis=1)
+            out[on_edge] = self.edge_normals[tri[on_edge], (k + 1) % 3]
+        at_vertex = small.sum(axis=1) >= 2
+        if at_vertex.any():
+            k = np.argmax(bary[at_vertex], axis=1)
+            out[at_vertex] = self.vertex_normals[self.faces[tri[at_vertex], k]]
+        return out
+
+    def signed(self, points: np.ndarray, grid_phi: np.ndarray, grid_grad: np.ndarray, sure: float):
+        """Exact signed distance and gradient ``(phi (n,), grad (n, 3))``.
+
+        The sign is the grid's where ``|grid_phi| > sure``; nearer the surface it is that of
+        ``(p - q) . n`` with ``n`` the pseudo-normal of the nearest feature, oriented
+        along the grid gradient.
+        """
+        p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        d, q, normal = self.nearest(p)
+        flip = np.einsum("ij,ij->i", normal, grid_grad) < 0
+        normal = np.where(flip[:, None], -normal, normal)
+        diff = p - q
+        side = np.einsum("ij,ij->i", diff, normal)
+        sign = np.where(np.abs(grid_phi) > sure, np.sign(grid_phi), np.where(side < 0, -1.0, 1.0))
+        phi = sign * d
+        on_surface = d <= 1e-12
+        with np.errstate(invalid="ignore", divide="ignore"):
+            grad = np.where(on_surface[:, None], normal, sign[:, None] * diff / d[:, None])
+        return phi, grad

@@ -1,0 +1,97 @@
+"""Exact point-to-mesh distances (geometry.exact) against Coal's own call and closed forms."""
+
+import coal
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from stocs_pin.geometry import shapes
+from stocs_pin.geometry.exact import MeshDistance, pseudo_normals
+from stocs_pin.geometry.grid import GridSDF
+from stocs_pin.geometry.sdf import Box, HalfSpace, Union
+
+
+def _wall_reference(p):
+    """Exact signed distance of the wall scene's solid (floor z <= 0 plus the wall
+    y in [0.6, 0.65], z <= 0.15) for points outside it or inside the floor away from the wall."""
+    floor = HalfSpace((0, 0, 1), 0.0)
+    wall = Box(pin.SE3(np.eye(3), np.array([0.5, 0.625, -0.05])), [0.5, 0.025, 0.2])
+    return Union([floor, wall]).distance(p)
+
+
+@pytest.fixture(scope="module")
+def wall():
+    mesh = shapes.wall(0.6, 0.05, 0.15)
+    grid = GridSDF.from_mesh(mesh, 0.005).attach_mesh(mesh.vertices, mesh.faces)
+    return mesh, grid
+
+
+def test_distances_equal_coal_own_call():
+    rng = np.random.default_rng(0)
+    mesh = shapes.corner()
+    md = MeshDistance(mesh.vertices, mesh.faces)
+    p = rng.uniform([0.5, 0.5, -0.05], [0.8, 0.7, 0.2], (300, 3))
+    d, q, _ = md.nearest(p)
+    bvh = coal.BVHModelOBBRSS()
+    bvh.beginModel(len(mesh.faces), len(mesh.vertices))
+    bvh.addVertices(mesh.vertices)
+    bvh.addTriangles(mesh.faces)
+    bvh.endModel()
+    ref = np.array([coal.distance(bvh, coal.Transform3s(), coal.Sphere(0.0),
+                                  coal.Transform3s(np.eye(3), x), coal.DistanceRequest(),
+                                  coal.DistanceResult()) for x in p])
+    np.testing.assert_allclose(d, np.abs(ref), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(p - q, axis=1), d, atol=1e-12)
+
+
+def test_exact_where_the_grid_underestimates_a_concave_edge(wall):
+    _, grid = wall
+    rng = np.random.default_rng(1)
+    # Outside the solid, within 1 cm of the concave edge (y = 0.6, z = 0).
+    p = np.column_stack([rng.uniform(0.2, 0.8, 3000), rng.uniform(0.59, 0.6, 3000), rng.uniform(0.0, 0.01, 3000)])
+    ref = _wall_reference(p)
+    phi, grad = grid.evaluate_exact(p)
+    np.testing.assert_allclose(phi, ref, atol=1e-12)
+    # The interpolated grid lies below the kink (what the exact query is for), by up to
+    # about a quarter cell.
+    below = ref - grid.distance(p)
+    assert below.max() > 0.2 * 0.005
+    # Gradients: unit, and the face normal away from the edge's Voronoi region.
+    np.testing.assert_allclose(np.linalg.norm(grad, axis=1), 1.0, atol=1e-9)
+    on_floor = (p[:, 1] < 0.6 - p[:, 2] - 1e-6)
+    np.testing.assert_allclose(grad[on_floor], [[0, 0, 1]] * on_floor.sum(), atol=1e-9)
+
+
+def test_sign_inside_near_edges_and_on_the_surface(wall):
+    _, grid = wall
+    rng = np.random.default_rng(2)
+    # Just inside the floor, under the concave edge, inside the wall near its convex top edge.
+    p = np.concatenate([
+        np.column_stack([rng.uniform(0.2, 0.8, 500), rng.uniform(0.5, 0.7, 500), rng.uniform(-4e-3, -1e-6, 500)]),
+        np.column_stack([rng.uniform(0.2, 0.8, 500), rng.uniform(0.6, 0.65, 500), rng.uniform(0.146, 0.15 - 1e-6, 500)]),
+    ])
+    phi, _ = grid.evaluate_exact(p)
+    assert np.all(phi < 0)
+    on = np.column_stack([rng.uniform(0.2, 0.8, 100), rng.uniform(0.2, 0.55, 100), np.zeros(100)])
+    phi, grad = grid.evaluate_exact(on)
+    np.testing.assert_allclose(phi, 0.0, atol=1e-15)
+    np.testing.assert_allclose(grad, [[0, 0, 1]] * 100, atol=1e-12)
+
+
+def test_pseudo_normals_of_a_cube():
+    mesh = shapes.box((1.0, 1.0, 1.0))
+    face, edge, vertex = pseudo_normals(mesh.vertices, mesh.faces)
+    # Every vertex normal of a cube points along its corner diagonal.
+    np.testing.assert_allclose(vertex, mesh.vertices / np.linalg.norm(mesh.vertices, axis=1, keepdims=True),
+                               atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(edge, axis=2), 1.0)
+    assert np.all(np.einsum("fj,fej->fe", face, edge) > 0.7)  # each edge normal leans to its face
+
+
+def test_without_a_mesh_evaluate_exact_is_the_interpolation():
+    mesh = shapes.plane_slab(1.0, 0.25)
+    grid = GridSDF.from_mesh(mesh, 0.01, use_cache=False)
+    p = np.random.default_rng(3).uniform([0.1, 0.1, -0.05], [0.9, 0.9, 0.05], (100, 3))
+    a, b = grid.evaluate(p), grid.evaluate_exact(p)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
