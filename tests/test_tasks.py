@@ -24,7 +24,8 @@ from stocs_pin.tasks import (
     rest_placement,
 )
 
-BUILTIN = ["blob_pivot", "box_pivot", "box_push", "box_step", "ltool_rotate", "sphere_roll"]
+BUILTIN = ["blob_pivot", "book_wall_pivot", "box_board", "box_corner", "box_pivot", "box_push", "box_shelf",
+           "box_step", "box_wall", "cylinder_wall", "ltool_rotate", "sphere_roll"]
 OBJECTS = MODELS_DIR / "objects"
 
 
@@ -114,7 +115,9 @@ def test_builtin_loads_and_rests_on_environment(tasks, name):
     # Start and goal rest on the environment: the lowest cloud point touches.
     for placement in (problem.start, problem.goal):
         assert abs(task.clearance(placement)) <= 1e-4
-    tolerance = 1e-3 if name == "box_push" else 1e-2
+    # Pushes are relaxed by 1 mm, rotations by 1 cm (README of models/tasks).
+    pushes = ("box_push", "box_board", "box_wall", "box_corner", "box_shelf")
+    tolerance = 1e-3 if name in pushes else 1e-2
     assert problem.start_tolerance == problem.goal_tolerance == tolerance
 
 

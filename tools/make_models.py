@@ -54,6 +54,8 @@ MODELS: tuple[ModelSpec, ...] = (
               "open_basket((0.36, 0.24, 0.2), 0.005)",
               "thin-walled open basket, stand-in for the paper's basket (not available); "
               "base on z = 0"),
+    ModelSpec("objects/flat_box.obj", lambda: shapes.box((0.06, 0.1, 0.02)),
+              "box((0.06, 0.1, 0.02))", "flat box (a book) 6 x 10 x 2 cm, centred at the origin"),
     ModelSpec("environments/plane.obj", lambda: shapes.plane_slab(1.0, 0.25),
               "plane_slab(1.0, 0.25)", "table [0,1]^2 x [-0.25, 0], top at z = 0"),
     ModelSpec("environments/step.obj", lambda: shapes.step(0.03, 0.5),
@@ -64,6 +66,18 @@ MODELS: tuple[ModelSpec, ...] = (
               "bowl(0.1, resolution=41)", "paraboloid dish, z = 0 at the centre, 0.1 mid-side"),
     ModelSpec("environments/curve.obj", lambda: shapes.curve(0.03, 0.5, resolution=41),
               "curve(0.03, 0.5, resolution=41)", "undulating floor z = 0.03 sin(2 pi x / 0.5)"),
+    ModelSpec("environments/board.obj", lambda: shapes.cell_union(
+                  [0.2, 0.8], [0.3, 0.7], [0.285, 0.3], [[[True]]], source="board"),
+              "cell_union([0.2, 0.8], [0.3, 0.7], [0.285, 0.3], [[[True]]])",
+              "free 15 mm board 0.6 x 0.4 m, top at z = 0.3 (the board A/B of the mesh-environments issue)"),
+    ModelSpec("environments/wall.obj", lambda: shapes.wall(0.6, 0.05, 0.15),
+              "wall(0.6, 0.05, 0.15)", "floor z = 0 and a 15 cm wall along x from y = 0.6 (concave edge)"),
+    ModelSpec("environments/corner.obj", lambda: shapes.corner(0.7, 0.6, 0.05, 0.15),
+              "corner(0.7, 0.6, 0.05, 0.15)",
+              "floor and two 15 cm walls (from y = 0.6 and from x = 0.7) meeting in a corner"),
+    ModelSpec("environments/shelf.obj", lambda: shapes.shelf(0.3, 0.015, (0.2, 0.8), (0.3, 0.7), 0.02, 0.2),
+              "shelf(0.3, 0.015, (0.2, 0.8), (0.3, 0.7), 0.02, 0.2)",
+              "free shelf: 15 mm board, top at z = 0.3, back wall from y = 0.7 rising 0.2 m"),
 )  # fmt: skip
 
 #: Paper-like resolutions (m) shown in the README, plus the "dense" class of ~70k points.

@@ -24,6 +24,9 @@ __all__ = [
     "bottle",
     "bowl",
     "box",
+    "cell_union",
+    "corner",
+    "shelf",
     "curve",
     "cylinder",
     "extrude_polygon",
@@ -35,6 +38,7 @@ __all__ = [
     "revolution",
     "slope",
     "step",
+    "wall",
 ]
 
 
@@ -474,3 +478,102 @@ def curve(
         lambda x, y: amplitude * np.sin(2.0 * np.pi * x / wavelength) + 0.0 * y,
         size, depth, resolution, source=f"curve(a={amplitude}, wavelength={wavelength})",
     )  # fmt: skip
+
+
+# ------------------------------------------------------- scenes of walls, corners, shelves
+def cell_union(xs, ys, zs, occupied, source: str | None = None) -> TriangleMesh:
+    """The boundary of a union of cells of a rectilinear grid, as one closed mesh.
+
+    ``xs``, ``ys``, ``zs`` are increasing breakpoints; ``occupied[i, j, k]`` says whether the
+    cell ``[xs[i], xs[i+1]] x [ys[j], ys[j+1]] x [zs[k], zs[k+1]]`` is solid. Every face
+    between a solid and an empty cell becomes two triangles, outward; all vertices lie on
+    the grid, so there are no T-junctions and the mesh is watertight as long as no two
+    solid cells touch along an edge only (checked). Floors, walls, corners, shelves and
+    bins with exactly planar faces and sharp concave edges are unions of a few cells.
+    """
+    axes = [np.asarray(a, dtype=np.float64) for a in (xs, ys, zs)]
+    occ = np.asarray(occupied, dtype=bool)
+    if occ.shape != tuple(len(a) - 1 for a in axes) or any(np.any(np.diff(a) <= 0) for a in axes):
+        raise ValueError("occupied must have shape (len(xs)-1, len(ys)-1, len(zs)-1), breakpoints increasing")
+    shape = tuple(len(a) for a in axes)
+
+    def vid(i, j, k):
+        return (i * shape[1] + j) * shape[2] + k
+
+    faces = []
+    for axis in range(3):
+        pad = [(0, 0)] * 3
+        pad[axis] = (1, 1)
+        o = np.pad(occ, pad)
+        lo = np.take(o, np.arange(o.shape[axis] - 1), axis=axis)
+        hi = np.take(o, np.arange(1, o.shape[axis]), axis=axis)
+        for outward, mask in ((1, lo & ~hi), (-1, hi & ~lo)):
+            idx = np.argwhere(mask)  # (m, 3): face at breakpoint idx[axis] of cell idx
+            if not len(idx):
+                continue
+            u, w = (axis + 1) % 3, (axis + 2) % 3  # (u, w, axis) right-handed
+            corners = []
+            for du, dw in ((0, 0), (1, 0), (1, 1), (0, 1)):
+                c = idx.copy()
+                c[:, u] += du
+                c[:, w] += dw
+                corners.append(vid(c[:, 0], c[:, 1], c[:, 2]))
+            a, b, c, d = corners if outward > 0 else corners[::-1]
+            faces += [np.stack([a, b, c], 1), np.stack([a, c, d], 1)]
+    faces = np.concatenate(faces)
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    used, faces = np.unique(faces, return_inverse=True)
+    mesh = TriangleMesh(grid[used], faces.reshape(-1, 3), source=source or "cell_union")
+    if not mesh.is_watertight():
+        raise ValueError(f"{mesh.source}: solid cells touch along an edge only; the union is not a closed manifold")
+    return mesh
+
+
+def wall(
+    wall_y: float = 0.6, thickness: float = 0.05, height: float = 0.15, size: float = 1.0, depth: float = 0.25
+) -> TriangleMesh:
+    """Floor z = 0 over [0, size]^2 with a wall along x on ``y in [wall_y, wall_y + thickness]``
+    up to z = ``height``: a concave edge at ``(y = wall_y, z = 0)``."""
+    if not (0 < wall_y < wall_y + thickness <= size) or height <= 0:
+        raise ValueError("need 0 < wall_y < wall_y + thickness <= size and height > 0")
+    ys = [0.0, wall_y, wall_y + thickness] + ([size] if wall_y + thickness < size else [])
+    occ = np.zeros((1, len(ys) - 1, 2), dtype=bool)
+    occ[0, :, 0] = True
+    occ[0, 1, 1] = True
+    return cell_union([0.0, size], ys, [-depth, 0.0, height], occ, source=f"wall(y={wall_y}, h={height})")
+
+
+def corner(
+    wall_x: float = 0.7, wall_y: float = 0.6, thickness: float = 0.05, height: float = 0.15,
+    size: float = 1.0, depth: float = 0.25,
+) -> TriangleMesh:
+    """Floor z = 0 with two walls up to ``height``: one along x beyond ``y = wall_y``, one along
+    y beyond ``x = wall_x`` (each ``thickness`` thick); the inner corner is at
+    ``(wall_x, wall_y, 0)``, where three planes meet."""
+    if not (0 < wall_x and wall_x + thickness <= size and 0 < wall_y and wall_y + thickness <= size):
+        raise ValueError("walls must lie inside the footprint")
+    xs = [0.0, wall_x, wall_x + thickness, size]
+    ys = [0.0, wall_y, wall_y + thickness, size]
+    occ = np.zeros((3, 3, 2), dtype=bool)
+    occ[:, :, 0] = True
+    occ[:2, 1, 1] = True  # the wall along x, up to the x-wall
+    occ[1, :2, 1] = True  # the wall along y
+    return cell_union(xs, ys, [-depth, 0.0, height], occ, source=f"corner(x={wall_x}, y={wall_y})")
+
+
+def shelf(
+    board_z: float = 0.3, board_thickness: float = 0.015, x_range=(0.2, 0.8), y_range=(0.3, 0.7),
+    back_thickness: float = 0.02, back_height: float = 0.2,
+) -> TriangleMesh:
+    """A free shelf: a thin board (top at ``board_z``) over ``x_range x y_range`` with a back
+    wall rising ``back_height`` above it beyond ``y = y_range[1]``, as one closed mesh (an L
+    section in the yz plane). The board is thin on purpose: its medial plane lies
+    ``board_thickness / 2`` under the surface."""
+    x0, x1 = x_range
+    y0, y1 = y_range
+    zs = [board_z - board_thickness, board_z, board_z + back_height]
+    occ = np.zeros((1, 2, 2), dtype=bool)
+    occ[0, :, 0] = True
+    occ[0, 1, 1] = True
+    return cell_union([x0, x1], [y0, y1, y1 + back_thickness], zs, occ,
+                      source=f"shelf(z={board_z}, t={board_thickness})")
