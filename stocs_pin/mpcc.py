@@ -45,22 +45,14 @@ import numpy as np
 import pinocchio as pin
 import scipy.sparse as sp
 
+from . import constraints
+from .constraints import ANG, DX, INF, OMEGA, VEL, RowLayout, skew
 from .problem import TrajectoryProblem
 
-INF = 1e20  # proxsuite's "no bound"
+__all__ = ["INF", "InnerMPCC", "Iterate", "MPCCWorkspace", "VariableLayout", "helper_axes", "pyramid_edges",
+           "skew", "tangent_basis"]
 
-# Per-step block: pose step, then twist.
-DX, OMEGA, VEL, ANG = 0, 3, 6, 9
-STEP_HEADER = 12
-
-
-def skew(v: np.ndarray) -> np.ndarray:
-    """Batched cross-product matrices: (..., 3) -> (..., 3, 3)."""
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
-    return out
+STEP_HEADER = 12  # per-step block: pose step (dx, omega), then twist (v, w)
 
 
 #: Added to ``|n|`` before choosing a tangent basis's helper axis (the world axis least
@@ -271,31 +263,40 @@ class Linearization:
     u: np.ndarray
 
 
-class _Triplets:
-    """Accumulates COO triplets from dense blocks (vectorised, no per-row Python loop)."""
+@dataclass
+class MPCCWorkspace:
+    """What the solver changes while it works on one :class:`InnerMPCC` (Pinocchio's
+    ``Data`` to the model's ``Model``): created by :meth:`InnerMPCC.new_workspace`,
+    passed explicitly to every method that linearises.
 
-    def __init__(self):
-        self.rows, self.cols, self.vals = [], [], []
+    Attributes:
+        normals: (N, 3) unit contact normal of each index point at the last frame refresh.
+        edges: (N, k, 3) its friction-pyramid edges.
+        helper_axis: (N,) tangent-basis helper axis of each point (:func:`helper_axes`),
+            -1 before its first refresh; held across refreshes.
+        dnormals, dedges: (N, 3, 3), (N, k, 3, 3) how they turn with the point (only with
+            ``frame_derivatives``).
+        fixed_zero: boolean mask over the variables pinned at 0 while polishing, or None.
+        eq_scale, in_scale: the row scales of the last assembly.
+    """
 
-    def add(self, rows, cols, vals):
-        rows, cols, vals = np.broadcast_arrays(
-            np.asarray(rows)[..., :, None], np.asarray(cols)[..., None, :], np.asarray(vals, dtype=float)
-        )
-        self.rows.append(rows.ravel())
-        self.cols.append(cols.ravel())
-        self.vals.append(vals.ravel())
-
-    def matrix(self, shape) -> sp.csc_matrix:
-        if not self.rows:
-            return sp.csc_matrix(shape)
-        return sp.csc_matrix(
-            (np.concatenate(self.vals), (np.concatenate(self.rows), np.concatenate(self.cols))),
-            shape=shape,
-        )
+    normals: np.ndarray
+    edges: np.ndarray
+    helper_axis: np.ndarray
+    dnormals: np.ndarray
+    dedges: np.ndarray
+    fixed_zero: np.ndarray | None = None
+    eq_scale: np.ndarray | None = None
+    in_scale: np.ndarray | None = None
 
 
 class InnerMPCC:
     """The finite MPCC ``P(Y)`` for index sets ``Y_t`` (object-frame points, per step).
+
+    The model is immutable after construction: problem, index points, the variable layout
+    (:class:`VariableLayout`) and the constraint blocks with their row layout
+    (:mod:`stocs_pin.constraints`, :attr:`rows`). Everything a solve changes lives in an
+    :class:`MPCCWorkspace`.
 
     Args:
         problem: the trajectory problem.
@@ -334,16 +335,22 @@ class InnerMPCC:
             self.robot_dirs = np.concatenate([problem.robot.normals[:, None, :], self.robot_edges], axis=1)
             self.robot_arm = problem.robot.points - problem.body.com  # (n_r, 3)
             self.robot_moment_dirs = np.cross(self.robot_arm[:, None, :], self.robot_dirs)
-        self.fixed_zero: np.ndarray | None = None  # boolean mask, set while polishing
-        self.normals = np.zeros((self.layout.n_points, 3))
-        self.normals[:, 2] = 1.0
-        # Each point's tangent-basis helper axis, chosen at its first frame refresh and then
-        # held (helper_axes): part of the workspace, carried over by transfer().
-        self.helper_axis = np.full(self.layout.n_points, -1, dtype=np.int64)
-        self.edges = pyramid_edges(self.normals, k)
-        self.dnormals = np.zeros((self.layout.n_points, 3, 3))
-        self.dedges = np.zeros((self.layout.n_points, k, 3, 3))
         self._scales()
+        self.blocks = constraints.default_blocks(
+            problem.sliding, self.layout.n_points > 0, self.layout.n_robot > 0, self.layout.n_steps)
+        #: Where each constraint block's rows are (what the SQP reads).
+        self.rows: RowLayout = constraints.row_layout(self.blocks, self)
+
+    def new_workspace(self) -> MPCCWorkspace:
+        """A fresh workspace: frames not yet evaluated (normals +z), nothing pinned."""
+        n, k = self.layout.n_points, self.problem.friction_edges
+        normals = np.zeros((n, 3))
+        normals[:, 2] = 1.0
+        return MPCCWorkspace(
+            normals=normals, edges=pyramid_edges(normals, k),
+            helper_axis=np.full(n, -1, dtype=np.int64),
+            dnormals=np.zeros((n, 3, 3)), dedges=np.zeros((n, k, 3, 3)),
+        )
 
     # ------------------------------------------------------------------ set-up
     def _scales(self):
@@ -374,8 +381,9 @@ class InnerMPCC:
                 s[L.point(L.S_SLIP).ravel()] = self.speed_scale
         return s
 
-    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Lower and upper bounds on the Euclidean variables (pose slots: +-INF)."""
+    def bounds(self, ws: MPCCWorkspace | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds on the Euclidean variables (pose slots: +-INF); with the
+        variables that ``ws.fixed_zero`` pins held at 0."""
         L, pb = self.layout, self.problem
         lo = np.full(L.size, -INF)
         hi = np.full(L.size, INF)
@@ -388,9 +396,9 @@ class InnerMPCC:
         lo[vel[0]] = hi[vel[0]] = 0.0
         lo[ang[0]] = hi[ang[0]] = 0.0
         self._force_and_slack_bounds(lo, hi)
-        if self.fixed_zero is not None:  # polishing: one member of each pair pinned at 0
-            hi[self.fixed_zero] = 0.0
-            lo[self.fixed_zero] = np.minimum(lo[self.fixed_zero], 0.0)
+        if ws is not None and ws.fixed_zero is not None:  # polishing: one member of each pair at 0
+            hi[ws.fixed_zero] = 0.0
+            lo[ws.fixed_zero] = np.minimum(lo[ws.fixed_zero], 0.0)
         return lo, hi
 
     def _force_and_slack_bounds(self, lo, hi) -> None:
@@ -432,15 +440,18 @@ class InnerMPCC:
         return np.concatenate(a), np.concatenate(b)
 
     # ------------------------------------------------------------------ iterates
-    def initial_iterate(self, positions=None, rotations=None) -> Iterate:
-        """Poses (default: interpolation start -> goal), zero forces and consistent slacks."""
+    def initial_iterate(self, ws: MPCCWorkspace | None = None, positions=None, rotations=None) -> Iterate:
+        """Poses (default: interpolation start -> goal), zero forces and consistent slacks;
+        refreshes the frames in ``ws`` (default: a scratch workspace; a new workspace
+        refreshed at the same iterate has the same frames)."""
         pb = self.problem
+        ws = self.new_workspace() if ws is None else ws
         if positions is None or rotations is None:
             positions, rotations = interpolate_poses(pb.start, pb.goal, pb.n_steps)
         it = Iterate(np.array(positions, float), np.array(rotations, float), np.zeros(self.layout.size))
         self.set_twists_from_poses(it)
-        self.refresh_frames(it)
-        self.reset_slacks(it, np.arange(self.layout.n_points))
+        self.refresh_frames(ws, it)
+        self.reset_slacks(ws, it, np.arange(self.layout.n_points))
         return it
 
     def set_twists_from_poses(self, it: Iterate) -> None:
@@ -459,16 +470,19 @@ class InnerMPCC:
         it.values[L.step(VEL)] = np.clip(v, lo[L.step(VEL)], hi[L.step(VEL)])
         it.values[L.step(ANG)] = np.clip(w, lo[L.step(ANG)], hi[L.step(ANG)])
 
-    def transfer(self, old: InnerMPCC, it: Iterate) -> Iterate:
+    def transfer(self, old: InnerMPCC, old_ws: MPCCWorkspace, it: Iterate) -> tuple[Iterate, MPCCWorkspace]:
         """Map an iterate of ``old`` (a subset index set, extended by appending) to this one.
 
-        Existing variables keep their values. New points start with zero force, except at a
-        step that had no point before: there the new points share the weight ``m g``
-        equally as normal force. Slacks are set consistently with the current poses.
+        Existing variables keep their values, and existing points their tangent-basis
+        helper axes. New points start with zero force, except at a step that had no point
+        before: there the new points share the weight ``m g`` equally as normal force.
+        Slacks are set consistently with the current poses. Returns the iterate and a
+        workspace of this model with its frames refreshed.
         """
         L, Lo = self.layout, old.layout
         if L.n_steps != Lo.n_steps or np.any(L.points_per_step < Lo.points_per_step):
             raise ValueError("index sets may only grow between inner problems")
+        ws = self.new_workspace()
         new = Iterate(it.positions.copy(), it.rotations.copy(), np.zeros(L.size))
         for off in (VEL, ANG):
             new.values[L.step(off)] = it.values[Lo.step(off)]
@@ -484,7 +498,7 @@ class InnerMPCC:
                 raise ValueError("the new index set must extend the old one by appending points")
             rng = np.arange(Lo.point_size)
             new.values[L.point_base[mapped][:, None] + rng] = it.values[Lo.point_base[:, None] + rng]
-            self.helper_axis[mapped] = old.helper_axis
+            ws.helper_axis[mapped] = old_ws.helper_axis
         fresh = np.setdiff1d(np.arange(L.n_points), mapped)
         # At a step without any contact force yet, the fresh points share the weight. With
         # lambda = 0 and a gap phi > 0, the linearised complementarity lambda phi <= eps
@@ -493,9 +507,9 @@ class InnerMPCC:
         # Every point of a bare step is fresh, so the share is m g / points_per_step.
         bare_fresh = fresh[Lo.points_per_step[L.point_step[fresh]] == 0]
         new.values[L.point(L.LAM_N)[bare_fresh]] = self.force_scale / L.points_per_step[L.point_step[bare_fresh]]
-        self.refresh_frames(new)
-        self.reset_slacks(new, fresh)
-        return new
+        self.refresh_frames(ws, new)
+        self.reset_slacks(ws, new, fresh)
+        return new, ws
 
     def world_points(self, it: Iterate) -> np.ndarray:
         L = self.layout
@@ -509,8 +523,8 @@ class InnerMPCC:
             return 0.0
         return max(0.0, -float(self.problem.environment.evaluate_exact(self.world_points(it))[0].min()))
 
-    def refresh_frames(self, it: Iterate) -> None:
-        """Re-evaluate each index point's contact normal and pyramid edges at ``it``."""
+    def refresh_frames(self, ws: MPCCWorkspace, it: Iterate) -> None:
+        """Re-evaluate each index point's contact normal and pyramid edges at ``it``, in ``ws``."""
         if not self.layout.n_points:
             return
         env = self.problem.environment
@@ -519,16 +533,16 @@ class InnerMPCC:
         norm = np.linalg.norm(grad, axis=1, keepdims=True)
         bad = norm[:, 0] < 1e-12
         grad = np.where(bad[:, None], np.array([0.0, 0.0, 1.0]), grad / np.maximum(norm, 1e-12))
-        self.normals = grad
-        self.helper_axis = helper_axes(grad, self.helper_axis)
-        self.edges = pyramid_edges(grad, self.problem.friction_edges, self.helper_axis)
+        ws.normals = grad
+        ws.helper_axis = helper_axes(grad, ws.helper_axis)
+        ws.edges = pyramid_edges(grad, self.problem.friction_edges, ws.helper_axis)
         if self.frame_derivatives:
             hess = env.hessian(world)
             hess[bad] = 0.0
-            self.dnormals, self.dedges = frame_derivatives(grad, np.maximum(norm[:, 0], 1e-12), hess,
-                                                           self.problem.friction_edges, self.helper_axis)
+            ws.dnormals, ws.dedges = frame_derivatives(grad, np.maximum(norm[:, 0], 1e-12), hess,
+                                                       self.problem.friction_edges, ws.helper_axis)
 
-    def reset_slacks(self, it: Iterate, which: np.ndarray) -> None:
+    def reset_slacks(self, ws: MPCCWorkspace, it: Iterate, which: np.ndarray) -> None:
         """Set the slacks of points ``which`` to their defining expressions, clipped at 0."""
         if len(which) == 0:
             return
@@ -537,9 +551,9 @@ class InnerMPCC:
             # gamma = the largest slip speed against an edge, so that every slip slack is
             # >= 0 and the edge opposing the motion has slack 0 (maximal dissipation).
             it.values[L.point(L.GAMMA)[which]] = 0.0
-            _, _, slip0 = self._slack_definitions(it)
+            slip0 = self.slip_definitions(ws, it)
             it.values[L.point(L.GAMMA)[which]] = np.maximum(0.0, -slip0[which].min(axis=1))
-        phi, cone, slip = self._slack_definitions(it)
+        phi, cone, slip = self._slack_definitions(ws, it)
         pairs = [(L.S_PHI, phi), (L.S_CONE, cone)]
         if L.sliding:
             pairs.append((L.S_SLIP, slip))
@@ -559,35 +573,39 @@ class InnerMPCC:
         return new
 
     # ------------------------------------------------------------------ constraints
-    def _point_quantities(self, it: Iterate):
+    def point_quantities(self, it: Iterate):
+        """Rotation of each index point's step and its rotated body vector ``R y``."""
         L = self.layout
         R = it.rotations[L.point_step]  # (N, 3, 3)
         Ry = np.einsum("nij,nj->ni", R, self.points)
         return R, Ry
 
-    def _slack_definitions(self, it: Iterate, phi: np.ndarray | None = None):
+    def slip_definitions(self, ws: MPCCWorkspace, it: Iterate) -> np.ndarray:
+        """``gamma + d_k . (v + w x R y)`` per index point and edge, (N, k) (sliding only)."""
+        L = self.layout
+        z = it.values
+        _, Ry = self.point_quantities(it)
+        v = z[L.step(VEL)][L.point_step]
+        w = z[L.step(ANG)][L.point_step]
+        vp = v + np.cross(w, Ry)
+        return z[L.point(L.GAMMA)][:, None] + np.einsum("nkj,nj->nk", ws.edges, vp)
+
+    def _slack_definitions(self, ws: MPCCWorkspace, it: Iterate):
         """Values the slacks must equal: ``(phi, mu lam_n - sum lam_f, gamma + d_k . v_p)``;
         the last is None without sliding."""
         L, pb = self.layout, self.problem
         z = it.values
-        if phi is None:
-            phi = pb.environment.evaluate_exact(self.world_points(it))[0]
+        phi = pb.environment.evaluate_exact(self.world_points(it))[0]
         cone = pb.friction * z[L.point(L.LAM_N)] - z[L.point(L.LAM_F)].sum(axis=1)
-        slip = None
-        if L.sliding:
-            _, Ry = self._point_quantities(it)
-            v = z[L.step(VEL)][L.point_step]
-            w = z[L.step(ANG)][L.point_step]
-            vp = v + np.cross(w, Ry)
-            slip = z[L.point(L.GAMMA)][:, None] + np.einsum("nkj,nj->nk", self.edges, vp)
+        slip = self.slip_definitions(ws, it) if L.sliding else None
         return phi, cone, slip
 
-    def contact_forces(self, it: Iterate) -> np.ndarray:
+    def contact_forces(self, ws: MPCCWorkspace, it: Iterate) -> np.ndarray:
         """World environment force at each index point: (N, 3)."""
         L = self.layout
         z = it.values
-        return z[L.point(L.LAM_N)][:, None] * self.normals + np.einsum(
-            "nk,nkj->nj", z[L.point(L.LAM_F)], self.edges
+        return z[L.point(L.LAM_N)][:, None] * ws.normals + np.einsum(
+            "nk,nkj->nj", z[L.point(L.LAM_F)], ws.edges
         )
 
     def robot_forces(self, it: Iterate) -> np.ndarray:
@@ -597,240 +615,45 @@ class InnerMPCC:
         u = it.values[self.layout.robot()]  # (T, n_r, k+1)
         return np.einsum("tjk,jkd->tjd", u, self.robot_dirs)
 
-    def evaluate(self, it: Iterate, eps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Constraint values: ``(c_eq, c_in, l_in, u_in)``, rows unscaled.
+    def evaluate(self, ws: MPCCWorkspace, it: Iterate, eps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Constraint values: ``(c_eq, c_in, l_in, u_in)``, rows unscaled, in :attr:`rows` order.
 
         The equality residual ``c_eq`` should be 0; the inequality rows must satisfy
         ``l_in <= c_in <= u_in``. Variable bounds are not included (they are kept satisfied).
         """
-        eq, ineq, _ = self._assemble(it, eps, jacobian=False)
+        eq, ineq, _ = self._assemble(ws, it, eps, jacobian=False)
         return eq, ineq[0], ineq[1], ineq[2]
 
-    def balance_residuals(self, it: Iterate) -> tuple[np.ndarray, np.ndarray]:
+    def balance_residuals(self, ws: MPCCWorkspace, it: Iterate) -> tuple[np.ndarray, np.ndarray]:
         """Net force (N) and torque about the centre of mass (N m) on the object at each
         step, world frame, (T, 3) each: the residual of the balance rows (0 when balanced).
         Adding a contact force ``F`` at world offset ``b`` from the centre of mass changes
         them by ``F`` and ``b x F``."""
-        eq, _, _ = self._assemble(it, 0.0, jacobian=False)
-        bal = eq[: 6 * self.layout.n_steps].reshape(-1, 6)
+        q = constraints.Quantities(self, ws, it, 0.0)
+        bal = constraints.Balance().assemble(q, self.rows["balance"].indices, None).values.reshape(-1, 6)
         return bal[:, :3].copy(), bal[:, 3:].copy()
 
-    def linearize(self, it: Iterate, eps: float) -> tuple:
+    def linearize(self, ws: MPCCWorkspace, it: Iterate, eps: float) -> tuple:
         """``(c_eq, J_eq, c_in, J_in, l_in, u_in)`` at ``it`` (unscaled rows, CSC Jacobians)."""
-        eq, ineq, jac = self._assemble(it, eps, jacobian=True)
+        eq, ineq, jac = self._assemble(ws, it, eps, jacobian=True)
         return eq, jac[0], ineq[0], jac[1], ineq[1], ineq[2]
 
-    def row_scales(self) -> tuple[np.ndarray, np.ndarray]:
-        """Scale factors making every equality/inequality row dimensionless (~1)."""
-        return self._eq_scale, self._in_scale
+    def row_scales(self, ws: MPCCWorkspace) -> tuple[np.ndarray, np.ndarray]:
+        """Scale factors making every equality/inequality row dimensionless (~1), as of the
+        last assembly with ``ws``."""
+        return ws.eq_scale, ws.in_scale
 
-    def _assemble(self, it: Iterate, eps: float, jacobian: bool):
-        L, pb = self.layout, self.problem
-        T, N, k, nr = L.n_steps, L.n_points, L.n_edges, L.n_robot
-        z = it.values
-        m, I_b, c_b = pb.body.mass, pb.body.inertia, pb.body.com
-        dt = pb.dt
-        dyn = np.arange(T) > 0 if pb.quasi_dynamic else np.zeros(T, dtype=bool)
-        R_t = it.rotations
-        Jeq, Jin = _Triplets(), _Triplets()
-        eq_vals, eq_scale, in_vals, in_lo, in_hi, in_scale = [], [], [], [], [], []
-        row = 0
-
-        # ---------------- balance (6 per step)
-        v_t, w_t = z[L.step(VEL)], z[L.step(ANG)]
-        force = np.tile(m * pb.gravity, (T, 1)) - (m / dt) * v_t * dyn[:, None]
-        I_w = R_t @ I_b @ np.swapaxes(R_t, 1, 2)
-        torque = -np.einsum("tij,tj->ti", I_w, w_t) / dt * dyn[:, None]
-        dforce_domega = np.zeros((T, 3, 3))
-        dtorque_domega = np.zeros((T, 3, 3))
-        if nr:
-            u = z[L.robot()]  # (T, nr, k+1)
-            a = np.einsum("tjk,jkd->tjd", u, self.robot_dirs)  # object frame
-            mom = np.cross(self.robot_arm[None], a)
-            a_sum, mom_sum = a.sum(axis=1), mom.sum(axis=1)
-            force += np.einsum("tij,tj->ti", R_t, a_sum)
-            torque += np.einsum("tij,tj->ti", R_t, mom_sum)
-            dforce_domega += -R_t @ skew(a_sum)
-            dtorque_domega += -R_t @ skew(mom_sum)
-        if N:
-            R, Ry = self._point_quantities(it)
-            b_w = Ry - np.einsum("nij,j->ni", R, c_b)  # R (y - c)
-            F = self.contact_forces(it)
-            np.add.at(force, L.point_step, F)
-            np.add.at(torque, L.point_step, np.cross(b_w, F))
-            # d(R b x F)/domega = [F]x R [b]x (F frozen in world)
-            yb = self.points - c_b
-            np.add.at(dtorque_domega, L.point_step, skew(F) @ R @ skew(yb))
-        u_b = np.einsum("tji,tj->ti", R_t, w_t)  # R^T w
-        dIw = R_t @ (I_b @ skew(u_b) - skew(u_b @ I_b.T))
-        dtorque_domega -= dIw / dt * dyn[:, None, None]
-        # Rows of step t: 6t..6t+2 force, 6t+3..6t+5 torque.
-        eq_vals.append(np.concatenate([force, torque], axis=1))
-        eq_scale.append(
-            np.repeat([[1 / self.force_scale] * 3 + [1 / (self.force_scale * self.length_scale)] * 3], T, axis=0)
-        )
-        bal_rows = row + 6 * np.arange(T)[:, None] + np.arange(6)[None, :]  # (T, 6)
-        row += 6 * T
-        if jacobian:
-            fr, tr = bal_rows[:, :3], bal_rows[:, 3:]
-            Jeq.add(fr, L.step(OMEGA), dforce_domega)
-            Jeq.add(tr, L.step(OMEGA), dtorque_domega)
-            Jeq.add(fr, L.step(VEL), -(m / dt) * np.eye(3)[None] * dyn[:, None, None])
-            Jeq.add(tr, L.step(ANG), -I_w / dt * dyn[:, None, None])
-            if nr:
-                ridx = L.robot()  # (T, nr, k+1)
-                # World directions R_t @ dirs as (T, nr, 3, k+1) blocks.
-                dirs_w = np.einsum("tid,jkd->tjik", R_t, self.robot_dirs)
-                mdirs_w = np.einsum("tid,jkd->tjik", R_t, self.robot_moment_dirs)
-                Jeq.add(np.repeat(fr[:, None, :], nr, axis=1), ridx, dirs_w)
-                Jeq.add(np.repeat(tr[:, None, :], nr, axis=1), ridx, mdirs_w)
-            if N:
-                pidx = np.concatenate([L.point(L.LAM_N)[:, None], L.point(L.LAM_F)], axis=1)
-                dirs = np.concatenate([self.normals[:, None, :], self.edges], axis=1)  # (N, k+1, 3)
-                Jeq.add(fr[L.point_step], pidx, np.swapaxes(dirs, 1, 2))
-                mdirs = np.cross(b_w[:, None, :], dirs)
-                Jeq.add(tr[L.point_step], pidx, np.swapaxes(mdirs, 1, 2))
-            if N and self.frame_derivatives:
-                # The contact frames turn with the points: dF/dp, chained through
-                # dp/ddx = I and dp/domega = -R [y]x.
-                dF_dp = z[L.point(L.LAM_N)][:, None, None] * self.dnormals + np.einsum(
-                    "nk,nkij->nij", z[L.point(L.LAM_F)], self.dedges)
-                dp_dom = -R @ skew(self.points)
-                Jeq.add(fr[L.point_step], L.step(DX)[L.point_step], dF_dp)
-                Jeq.add(fr[L.point_step], L.step(OMEGA)[L.point_step], dF_dp @ dp_dom)
-                dM_dp = skew(b_w) @ dF_dp
-                Jeq.add(tr[L.point_step], L.step(DX)[L.point_step], dM_dp)
-                Jeq.add(tr[L.point_step], L.step(OMEGA)[L.point_step], dM_dp @ dp_dom)
-
-        # ---------------- backward Euler (6 per step t >= 1)
-        if T > 1:
-            x = it.positions
-            res_x = x[1:] - x[:-1] - dt * v_t[1:]
-            res_r = np.zeros((T - 1, 3))
-            jl = np.zeros((T - 1, 3, 3))
-            for t in range(1, T):  # loop over time steps (T small), pin.log3 per step
-                E = R_t[t] @ R_t[t - 1].T
-                res_r[t - 1] = pin.log3(E) - dt * w_t[t]
-                if jacobian:
-                    jl[t - 1] = pin.Jlog3(E) @ R_t[t - 1]
-            eq_vals.append(np.concatenate([res_x, res_r], axis=1))
-            eq_scale.append(
-                np.concatenate([np.full((T - 1, 3), 1 / self.length_scale), np.ones((T - 1, 3))], axis=1)
-            )
-            eu_rows = row + 6 * np.arange(T - 1)[:, None] + np.arange(6)[None, :]
-            row += 6 * (T - 1)
-            if jacobian:
-                xr, rr = eu_rows[:, :3], eu_rows[:, 3:]
-                eye = np.broadcast_to(np.eye(3), (T - 1, 3, 3))
-                Jeq.add(xr, L.step(DX)[1:], eye)
-                Jeq.add(xr, L.step(DX)[:-1], -eye)
-                Jeq.add(xr, L.step(VEL)[1:], -dt * eye)
-                Jeq.add(rr, L.step(OMEGA)[1:], jl)
-                Jeq.add(rr, L.step(OMEGA)[:-1], -jl)
-                Jeq.add(rr, L.step(ANG)[1:], -dt * eye)
-
-        # ---------------- slack definitions (per point)
-        if N:
-            phi, grad = pb.environment.evaluate_exact(self.world_points(it))
-            _, cone_def, slip_def = self._slack_definitions(it, phi)
-            R, Ry = self._point_quantities(it)
-            # s_phi - phi = 0
-            rows_phi = row + np.arange(N)
-            row += N
-            eq_vals.append(z[L.point(L.S_PHI)] - phi)
-            eq_scale.append(np.full(N, 1 / self.length_scale))
-            # s_cone - (mu lam_n - sum lam_f) = 0
-            rows_cone = row + np.arange(N)
-            row += N
-            eq_vals.append(z[L.point(L.S_CONE)] - cone_def)
-            eq_scale.append(np.full(N, 1 / self.force_scale))
-            if L.sliding:
-                rows_slip = row + np.arange(N * k).reshape(N, k)
-                row += N * k
-                eq_vals.append((z[L.point(L.S_SLIP)] - slip_def).ravel())
-                eq_scale.append(np.full(N * k, 1 / self.speed_scale))
-            if jacobian:
-                one = np.ones((N, 1, 1))
-                Jeq.add(rows_phi[:, None], L.point(L.S_PHI)[:, None], one)
-                Jeq.add(rows_phi[:, None], L.step(DX)[L.point_step], -grad[:, None, :])
-                Rtg = np.einsum("nji,nj->ni", R, grad)
-                Jeq.add(rows_phi[:, None], L.step(OMEGA)[L.point_step], -np.cross(self.points, Rtg)[:, None, :])
-                Jeq.add(rows_cone[:, None], L.point(L.S_CONE)[:, None], one)
-                Jeq.add(rows_cone[:, None], L.point(L.LAM_N)[:, None], -pb.friction * one)
-                Jeq.add(rows_cone[:, None], L.point(L.LAM_F), np.ones((N, 1, k)))
-                if L.sliding:
-                    w_p = w_t[L.point_step]
-                    eye_k = np.broadcast_to(np.eye(k), (N, k, k))
-                    Jeq.add(rows_slip, L.point(L.S_SLIP), eye_k)
-                    Jeq.add(rows_slip, L.point(L.GAMMA)[:, None], -np.ones((N, k, 1)))
-                    Jeq.add(rows_slip, L.step(VEL)[L.point_step], -self.edges)
-                    Jeq.add(rows_slip, L.step(ANG)[L.point_step], -np.cross(Ry[:, None, :], self.edges))
-                    a_vec = np.einsum("nji,nkj->nki", R, np.cross(self.edges, w_p[:, None, :]))
-                    Jeq.add(rows_slip, L.step(OMEGA)[L.point_step], np.cross(a_vec, self.points[:, None, :]))
-                if L.sliding and self.frame_derivatives:
-                    # Edges turning with the point: -(v_p . dd_k/dp) dp/d(dx, omega).
-                    v_p = v_t[L.point_step] + np.cross(w_p, Ry)
-                    dslip_dp = -np.einsum("nj,nkji->nki", v_p, self.dedges)
-                    Jeq.add(rows_slip, L.step(DX)[L.point_step], dslip_dp)
-                    Jeq.add(rows_slip, L.step(OMEGA)[L.point_step], dslip_dp @ (-R @ skew(self.points)))
-
-        n_eq = row
-        # ---------------- inequalities
-        irow = 0
-        # Scholtes-relaxed complementarity a * b <= eps.
-        ca, cb = self.complementarity_pairs()
-        if len(ca):
-            prod = z[ca] * z[cb]
-            in_vals.append(prod)
-            in_lo.append(np.full(len(ca), -INF))
-            in_hi.append(np.full(len(ca), eps))
-            in_scale.append(np.full(len(ca), 1.0 / (self.force_scale * self.length_scale)))
-            if jacobian:
-                r = irow + np.arange(len(ca))
-                Jin.add(r[:, None], ca[:, None], z[cb][:, None, None])
-                Jin.add(r[:, None], cb[:, None], z[ca][:, None, None])
-            irow += len(ca)
-        # Robot friction pyramids mu u_n - sum u_f >= 0.
-        if nr:
-            u = z[L.robot()]
-            mu_r = pb.robot.friction
-            in_vals.append((mu_r * u[..., 0] - u[..., 1:].sum(axis=-1)).ravel())
-            in_lo.append(np.zeros(T * nr))
-            in_hi.append(np.full(T * nr, INF))
-            in_scale.append(np.full(T * nr, 1 / self.force_scale))
-            if jacobian:
-                r = irow + np.arange(T * nr)
-                coef = np.concatenate([[mu_r], -np.ones(k)])
-                Jin.add(r[:, None], L.robot().reshape(T * nr, k + 1), np.broadcast_to(coef, (T * nr, 1, k + 1)))
-            irow += T * nr
-        # Start and goal rotation relaxations |log3(R_ref^T R)|_inf <= tol.
-        for t, ref, tol in ((0, pb.start, pb.start_tolerance), (T - 1, pb.goal, pb.goal_tolerance)):
-            E = ref.rotation.T @ R_t[t]
-            in_vals.append(pin.log3(E))
-            in_lo.append(np.full(3, -tol))
-            in_hi.append(np.full(3, tol))
-            in_scale.append(np.ones(3))
-            if jacobian:
-                Jin.add(irow + np.arange(3), L.step(OMEGA)[t], pin.Jlog3(E))
-            irow += 3
-        n_in = irow
-
-        eq = np.concatenate([np.ravel(v) for v in eq_vals])
-        self._eq_scale = np.concatenate([np.ravel(v) for v in eq_scale])
-        c_in = np.concatenate(in_vals)
-        self._in_scale = np.concatenate(in_scale)
-        ineq = (c_in, np.concatenate(in_lo), np.concatenate(in_hi))
-        jac = None
-        if jacobian:
-            jac = (Jeq.matrix((n_eq, L.size)), Jin.matrix((n_in, L.size)))
+    def _assemble(self, ws: MPCCWorkspace, it: Iterate, eps: float, jacobian: bool):
+        q = constraints.Quantities(self, ws, it, eps)
+        eq, ineq, jac, (ws.eq_scale, ws.in_scale) = constraints.assemble(self.blocks, self.rows, q, jacobian)
         return eq, ineq, jac
 
     # ------------------------------------------------------------------ bounds of a step
-    def step_bounds(self, it: Iterate, max_translation: float, max_rotation: float):
+    def step_bounds(self, ws: MPCCWorkspace, it: Iterate, max_translation: float, max_rotation: float):
         """Box on the step ``d`` keeping variable bounds, position bounds, start/goal
         position relaxations, and the pose trust region."""
         L, pb = self.layout, self.problem
-        lo, hi = self.bounds()
+        lo, hi = self.bounds(ws)
         dlo, dhi = lo - it.values, hi - it.values
         dlo = np.where(lo <= -INF, -INF, dlo)
         dhi = np.where(hi >= INF, INF, dhi)

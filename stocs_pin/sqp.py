@@ -42,7 +42,7 @@ import proxsuite
 import scipy.sparse as sp
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
-from .mpcc import INF, InnerMPCC, Iterate
+from .mpcc import INF, InnerMPCC, Iterate, MPCCWorkspace
 
 log = logging.getLogger(__name__)
 
@@ -289,23 +289,24 @@ class SQPResult:
     timings: Timings
     log: list[IterationLog]
     message: str = ""
+    workspace: MPCCWorkspace | None = None
+    """The workspace the solve used (frames refreshed at ``iterate``)."""
 
     @property
     def converged(self) -> bool:
         return self.status is Status.CONVERGED
 
 
-def residuals(mpcc: InnerMPCC, it: Iterate, eps: float) -> Residuals:
-    """Unscaled residuals of ``it`` (see :class:`Residuals`)."""
-    ceq, cin, lo, hi = mpcc.evaluate(it, eps)
-    L = mpcc.layout
-    T = L.n_steps
-    bal = np.abs(ceq[: 6 * T].reshape(T, 6))
+def residuals(mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float) -> Residuals:
+    """Unscaled residuals of ``it`` (see :class:`Residuals`), frames from ``ws``."""
+    ceq, cin, lo, hi = mpcc.evaluate(ws, it, eps)
+    bal = np.abs(ceq[mpcc.rows["balance"].slice].reshape(-1, 6))
     ca, cb = mpcc.complementarity_pairs()
     z = it.values
     comp = float(np.max(z[ca] * z[cb])) if len(ca) else 0.0
-    n_comp = len(ca)
-    other = np.maximum(cin[n_comp:] - hi[n_comp:], lo[n_comp:] - cin[n_comp:])
+    rest = np.ones(len(cin), dtype=bool)
+    rest[mpcc.rows.complementarity_rows] = False
+    other = np.maximum(cin[rest] - hi[rest], lo[rest] - cin[rest])
     return Residuals(
         penetration=mpcc.index_penetration(it),
         complementarity=comp,
@@ -325,11 +326,11 @@ class SQPSolver:
         self._column_steps = np.zeros(0, dtype=np.int64)  # time step of each variable
 
     # ------------------------------------------------------------------ merit
-    def _violation(self, mpcc: InnerMPCC, it: Iterate, eps: float) -> tuple[float, float]:
+    def _violation(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float) -> tuple[float, float]:
         """(l1, inf) norms of the scaled violation of all rows and variable bounds."""
-        ceq, cin, lo, hi = mpcc.evaluate(it, eps)
-        es, ins = mpcc.row_scales()
-        zlo, zhi = mpcc.bounds()
+        ceq, cin, lo, hi = mpcc.evaluate(ws, it, eps)
+        es, ins = mpcc.row_scales(ws)
+        zlo, zhi = mpcc.bounds(ws)
         z = it.values
         bound = np.maximum(0.0, np.maximum(zlo - z, z - zhi)) / mpcc.variable_scale()
         v = np.concatenate([np.abs(ceq) * es, np.maximum(0.0, np.maximum(cin - hi, lo - cin)) * ins, bound])
@@ -404,6 +405,7 @@ class SQPSolver:
         interrupt: Callable[[Iterate], str | None] | None = None,
         shorten_interrupted: bool = True,
         start_elastic: bool = False,
+        workspace: MPCCWorkspace | None = None,
     ) -> SQPResult:
         """Solve ``mpcc`` from ``iterate`` down the Scholtes schedule.
 
@@ -427,6 +429,8 @@ class SQPSolver:
             start_elastic: solve the first QP in elastic mode without trying the plain
                 one (for a start known to linearise infeasibly: proving that costs the
                 plain QP its iteration cap).
+            workspace: the workspace of ``mpcc`` to work in (default: a new one); the
+                result's ``workspace`` is the one used.
         """
         opts = self.options
         budget = opts.max_iterations if max_iterations is None else int(max_iterations)
@@ -434,6 +438,7 @@ class SQPSolver:
         run = _Run(budget=budget, interrupt=interrupt, shorten=shorten_interrupted, start_elastic=start_elastic)
         t_start = time.perf_counter()
         it = iterate.copy()
+        ws = mpcc.new_workspace() if workspace is None else workspace
         if opts.verbose:
             log.info("%4s %9s %10s %10s %9s %6s %8s %7s", "iter", "eps", "merit", "viol", "step",
                      "alpha", "qp_iter", "qp_ms")
@@ -441,21 +446,21 @@ class SQPSolver:
         for stage, eps in enumerate(schedule):
             final = stage == len(schedule) - 1
             tol = opts.tolerance if final else max(opts.tolerance, opts.scholtes.stage_tolerance)
-            status, message, it = self._run_stage(mpcc, it, eps, tol, run)
+            status, message, it = self._run_stage(mpcc, ws, it, eps, tol, run)
             if status is not Status.CONVERGED:
                 break
             # Polishing jumps from an intermediate stage straight to eps_min; once the final
             # stage has converged there is nothing left to gain.
             if opts.scholtes.polish and not final and eps <= opts.scholtes.polish_below and run.budget > run.used:
-                mpcc.fixed_zero = self._polish_mask(mpcc, it)
+                ws.fixed_zero = self._polish_mask(mpcc, it)
                 try:
                     # Pinned pairs are exact; the ambiguous rest goes straight to eps_min.
                     p_status, _, p_it = self._run_stage(
-                        mpcc, it, schedule[-1], opts.tolerance, run, limit=opts.scholtes.polish_iterations,
+                        mpcc, ws, it, schedule[-1], opts.tolerance, run, limit=opts.scholtes.polish_iterations,
                         elastic=False,  # an infeasible pinned problem means a wrong guess: give up
                     )
                 finally:
-                    mpcc.fixed_zero = None
+                    ws.fixed_zero = None
                 if p_status is Status.CONVERGED:
                     it = p_it
                     a, b = mpcc.complementarity_pairs()
@@ -464,14 +469,14 @@ class SQPSolver:
                         break
                     # Ambiguous pairs kept their relaxation: go on down the schedule.
         t0 = time.perf_counter()
-        mpcc.refresh_frames(it)
-        res = residuals(mpcc, it, eps)
+        mpcc.refresh_frames(ws, it)
+        res = residuals(mpcc, ws, it, eps)
         run.timings.assembly += time.perf_counter() - t0
         timings = run.timings
         timings.other = max(0.0, time.perf_counter() - t_start - timings.qp - timings.assembly)
         if polished:
             message = "polished: pinned pairs exact, the others within eps_min"
-        return SQPResult(status, it, run.used, eps, res, timings, run.history, message)
+        return SQPResult(status, it, run.used, eps, res, timings, run.history, message, ws)
 
     @staticmethod
     def _polish_mask(mpcc: InnerMPCC, it: Iterate) -> np.ndarray:
@@ -488,7 +493,7 @@ class SQPSolver:
         mask[b[clear & ~a_smaller]] = True
         return mask
 
-    def _run_stage(self, mpcc: InnerMPCC, it: Iterate, eps: float, tol: float, run: _Run,
+    def _run_stage(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float, tol: float, run: _Run,
                    limit: int | None = None, elastic: bool = True):
         """SQP iterations at fixed eps until the scaled violation is <= tol.
 
@@ -512,8 +517,8 @@ class SQPSolver:
         retry_wait, retry_backoff = 0, 1  # elastic QPs to wait before the next plain attempt
         while True:
             t0 = time.perf_counter()
-            mpcc.refresh_frames(it)
-            merit0, viol0 = self._violation(mpcc, it, eps)
+            mpcc.refresh_frames(ws, it)
+            merit0, viol0 = self._violation(mpcc, ws, it, eps)
             timings.assembly += time.perf_counter() - t0
             if not np.isfinite(merit0):
                 return Status.NUMERICAL_FAILURE, "non-finite constraint values", it
@@ -527,9 +532,9 @@ class SQPSolver:
                 return Status.INFEASIBLE, (f"stalled: {w} infeasible linearisations reduced the violation by less "
                                            f"than {opts.stall_decrease:.0%}"), it
             t0 = time.perf_counter()
-            ceq, Jeq, cin, Jin, lo, hi = mpcc.linearize(it, eps)
-            es, ins = mpcc.row_scales()
-            dlo, dhi = mpcc.step_bounds(it, opts.max_translation_step, opts.max_rotation_step)
+            ceq, Jeq, cin, Jin, lo, hi = mpcc.linearize(ws, it, eps)
+            es, ins = mpcc.row_scales(ws)
+            dlo, dhi = mpcc.step_bounds(ws, it, opts.max_translation_step, opts.max_rotation_step)
             A = (sp.diags(es) @ Jeq).tocsc()
             b = -es * ceq
             C = sp.vstack([sp.diags(ins) @ Jin, sp.identity(n)]).tocsc()
@@ -562,8 +567,7 @@ class SQPSolver:
                 # Infeasible linearisation: elastic variables e (free, quadratic penalty) on
                 # the equality and complementarity rows make it feasible, as SNOPT's elastic
                 # mode does; proxsuite's closest-feasible mode is the last resort.
-                n_comp = len(mpcc.complementarity_pairs()[0])
-                H, A, C = _elastic(weights, A, C, n_comp, opts.elastic_weight)
+                H, A, C = _elastic(weights, A, C, mpcc.rows.complementarity_rows, opts.elastic_weight)
                 results, more, _ = self._solve_qp(H, A, b, C, l_all, u_all, last_resort=True)
                 qp_time += more
                 # The quadratic penalty leaves part of the violation in e even when the
@@ -598,7 +602,7 @@ class SQPSolver:
             alpha, accepted = 1.0, False
             for _ in range(opts.line_search_steps):
                 trial = mpcc.retract(it, d, alpha)
-                merit, _ = self._violation(mpcc, trial, eps)
+                merit, _ = self._violation(mpcc, ws, trial, eps)
                 if merit <= (1.0 - opts.armijo * alpha) * merit0:
                     accepted = True
                     break
@@ -613,7 +617,7 @@ class SQPSolver:
                     trial, alpha = it, 0.0
                     for _ in range(INTERRUPT_HALVINGS):
                         t2 = mpcc.retract(it, d, a)
-                        if run.interrupt(t2) is None and self._violation(mpcc, t2, eps)[0] <= merit0:
+                        if run.interrupt(t2) is None and self._violation(mpcc, ws, t2, eps)[0] <= merit0:
                             trial, alpha = t2, a
                             break
                         a *= 0.5
@@ -669,16 +673,15 @@ def _step_grouped_order(B: sp.csr_matrix, column_steps: np.ndarray) -> np.ndarra
     return np.concatenate(parts)
 
 
-def _elastic(weights, A, C, n_comp: int, penalty: float):
-    """Append free elastic variables to the equality rows and the first ``n_comp``
-    inequality rows (the complementarity rows, which only have upper bounds)."""
+def _elastic(weights, A, C, comp_rows: np.ndarray, penalty: float):
+    """Append free elastic variables to the equality rows and to the complementarity rows
+    ``comp_rows`` of ``C`` (which only have upper bounds: ``a b - e <= eps``)."""
     n_eq, n_in = A.shape[0], C.shape[0]
+    n_comp = len(comp_rows)
     n_el = n_eq + n_comp
     A_el = sp.hstack([A, sp.identity(n_eq), sp.csc_matrix((n_eq, n_comp))]).tocsc()
-    C_el = sp.hstack([C, sp.vstack([
-        sp.hstack([sp.csc_matrix((n_comp, n_eq)), -sp.identity(n_comp)]),
-        sp.csc_matrix((n_in - n_comp, n_el)),
-    ])]).tocsc()
+    pick = sp.csc_matrix((-np.ones(n_comp), (np.asarray(comp_rows), np.arange(n_comp))), shape=(n_in, n_comp))
+    C_el = sp.hstack([C, sp.csc_matrix((n_in, n_eq)), pick]).tocsc()
     H = sp.diags(np.concatenate([weights, np.full(n_el, penalty)])).tocsc()
     return H, A_el, C_el
 

@@ -298,7 +298,8 @@ def solve(
     T = problem.n_steps
     index_sets = [np.zeros(0, dtype=np.int64) for _ in range(T)]
     mpcc = InnerMPCC(problem, [cloud[i] for i in index_sets])
-    it = mpcc.initial_iterate()
+    ws = mpcc.new_workspace()
+    it = mpcc.initial_iterate(ws)
     solver = SQPSolver(opts.sqp)
     history: list[list[np.ndarray]] = []
     logs: list[OuterIterationLog] = []
@@ -317,11 +318,11 @@ def solve(
         t_iter = time.perf_counter()
         new_sets = select(opts.oracle, closest, it.rotations, it.positions, index_sets)
         if opts.support_points and sqp_res is not None and _ended_infeasible(sqp_res):
-            new_sets = _add_support_points(opts, problem, mpcc, it, closest, new_sets)
+            new_sets = _add_support_points(opts, problem, mpcc, ws, it, closest, new_sets)
         grew = any(len(n) > len(o) for n, o in zip(new_sets, index_sets))
         if grew or k == 1:
             new_mpcc = InnerMPCC(problem, [cloud[i] for i in new_sets])
-            it = new_mpcc.transfer(mpcc, it)
+            it, ws = new_mpcc.transfer(mpcc, ws, it)
             mpcc, index_sets = new_mpcc, new_sets
         history.append([i.copy() for i in index_sets])
         budget = opts.inner_iterations + opts.inner_iterations_growth * (k - 1)
@@ -335,12 +336,12 @@ def solve(
         # stay closed (the linearised complementarity pins them): that first plain QP
         # is infeasible, and proving it costs proxsuite its iteration cap.
         start_elastic = bool(grew and k > 1 and mpcc.index_penetration(it) > 0.0)
-        sqp_res = solver.solve(mpcc, it, max_iterations=budget, interrupt=interrupt,
+        sqp_res = solver.solve(mpcc, it, workspace=ws, max_iterations=budget, interrupt=interrupt,
                                shorten_interrupted=shorten_sinking, start_elastic=start_elastic)
         if sqp_res.status is Status.NUMERICAL_FAILURE:
             status, message = sqp_res.status, f"inner solve failed: {sqp_res.message}"
             break
-        it = sqp_res.iterate
+        it, ws = sqp_res.iterate, sqp_res.workspace
         penetration = closest.deepest_penetration(it.rotations, it.positions)
         r = sqp_res.residuals
         logs.append(OuterIterationLog(
@@ -363,7 +364,7 @@ def solve(
             if sqp_res.status is Status.INFEASIBLE:
                 status, message = Status.INFEASIBLE, f"inner problem locally infeasible: {sqp_res.message}"
                 break
-    return _result(problem, mpcc, it, index_sets, history, logs, closest, success, status, message,
+    return _result(problem, mpcc, ws, it, index_sets, history, logs, closest, success, status, message,
                    time.perf_counter() - t_start, cloud)
 
 
@@ -405,10 +406,10 @@ def _ended_infeasible(sqp_res) -> bool:
             and sqp_res.log[-1].qp_mode == "elastic")
 
 
-def _add_support_points(opts: StocsOptions, problem: TrajectoryProblem, mpcc: InnerMPCC, it: Iterate,
+def _add_support_points(opts: StocsOptions, problem: TrajectoryProblem, mpcc: InnerMPCC, ws, it: Iterate,
                         closest: ClosestPoints, index_sets: list[np.ndarray]) -> list[np.ndarray]:
-    mpcc.refresh_frames(it)
-    net_force, net_torque = mpcc.balance_residuals(it)
+    mpcc.refresh_frames(ws, it)
+    net_force, net_torque = mpcc.balance_residuals(ws, it)
     return support_points(
         closest, it.rotations, it.positions, index_sets, net_force, net_torque, problem.body.com,
         problem.friction, mpcc.force_scale, mpcc.length_scale, opts.oracle.d_max, opts.oracle.uniqueness,
@@ -416,11 +417,11 @@ def _add_support_points(opts: StocsOptions, problem: TrajectoryProblem, mpcc: In
     )
 
 
-def _result(problem, mpcc: InnerMPCC, it: Iterate, index_sets, history, logs, closest, success, status,
+def _result(problem, mpcc: InnerMPCC, ws, it: Iterate, index_sets, history, logs, closest, success, status,
             message, elapsed, cloud) -> StocsResult:
     L = mpcc.layout
-    mpcc.refresh_frames(it)
-    res = residuals(mpcc, it, 0.0)
+    mpcc.refresh_frames(ws, it)
+    res = residuals(mpcc, ws, it, 0.0)
     pose_array = np.array([pin.SE3ToXYZQUAT(pin.SE3(R, x)) for R, x in zip(it.rotations, it.positions)])
     twists = np.concatenate([it.values[L.step(6)], it.values[L.step(9)]], axis=1)
     if L.n_robot:
@@ -430,7 +431,7 @@ def _result(problem, mpcc: InnerMPCC, it: Iterate, index_sets, history, logs, cl
     else:
         robot_forces = robot_points = np.zeros((L.n_steps, 0, 3))
     world = mpcc.world_points(it)
-    forces = mpcc.contact_forces(it)
+    forces = mpcc.contact_forces(ws, it)
     per_step_pts = [world[L.point_step == t] for t in range(L.n_steps)]
     per_step_f = [forces[L.point_step == t] for t in range(L.n_steps)]
     return StocsResult(

@@ -33,13 +33,15 @@ def random_problem(env, rng, sliding=True, quasi_dynamic=True, n_steps=4):
 
 
 def random_iterate(mpcc, rng):
-    it = mpcc.initial_iterate()
+    """A random iterate and a workspace with the frames refreshed there."""
+    ws = mpcc.new_workspace()
+    it = mpcc.initial_iterate(ws)
     it.positions += rng.normal(size=it.positions.shape) * 0.1
     it.rotations = np.array([R @ pin.exp3(rng.normal(size=3)) for R in it.rotations])
     it.values = np.abs(rng.normal(size=it.values.shape))
     it.values[mpcc.layout.pose_mask()] = 0.0
-    mpcc.refresh_frames(it)
-    return it
+    mpcc.refresh_frames(ws, it)
+    return it, ws
 
 
 @pytest.mark.parametrize("env", [HalfSpace(), Ball([0.0, 0.0, -1.0], 1.0)], ids=["plane", "ball"])
@@ -53,17 +55,18 @@ def test_jacobians_match_central_differences(env, sliding, quasi_dynamic, frame_
     pb = random_problem(env, rng, sliding, quasi_dynamic)
     mpcc = InnerMPCC(pb, [rng.normal(size=(n, 3)) * 0.05 for n in (2, 0, 3, 1)],
                      frame_derivatives=frame_derivatives)
-    it = random_iterate(mpcc, rng)
+    it, ws = random_iterate(mpcc, rng)
     eps = 1e-3
-    _, J_eq, _, J_in, _, _ = mpcc.linearize(it, eps)
+    _, J_eq, _, J_in, _, _ = mpcc.linearize(ws, it, eps)
 
     def rows(step, which):
         moved = mpcc.retract(it, step, 1.0)
-        if frame_derivatives:
-            mpcc.refresh_frames(moved)
-        out = mpcc.evaluate(moved, eps)[which]
-        mpcc.refresh_frames(it)
-        return out
+        frames = ws
+        if frame_derivatives:  # the frames follow the perturbed points
+            frames = mpcc.new_workspace()
+            frames.helper_axis = ws.helper_axis.copy()
+            mpcc.refresh_frames(frames, moved)
+        return mpcc.evaluate(frames, moved, eps)[which]
 
     n = mpcc.layout.size
     assert relative_error(J_eq.toarray(), central_jacobian(lambda d: rows(d, 0), n)) <= 1e-6
@@ -91,10 +94,10 @@ def test_transfer_keeps_values_and_loads_only_bare_steps():
     pb = random_problem(HalfSpace(), rng)
     old_pts = [rng.normal(size=(n, 3)) * 0.05 for n in (1, 0, 2, 1)]
     old = InnerMPCC(pb, old_pts)
-    it = random_iterate(old, rng)
+    it, old_ws = random_iterate(old, rng)
     new_pts = [np.vstack([p, rng.normal(size=(k, 3)) * 0.05]) for p, k in zip(old_pts, (1, 2, 0, 1))]
     new = InnerMPCC(pb, new_pts)
-    moved = new.transfer(old, it)
+    moved, ws = new.transfer(old, old_ws, it)
     Lo, Ln = old.layout, new.layout
     for t in range(4):
         no = Lo.points_per_step[t]
@@ -116,7 +119,7 @@ def test_transfer_keeps_values_and_loads_only_bare_steps():
         np.testing.assert_allclose(moved.values[Ln.point(Ln.S_CONE)[fresh]], pb.friction * lam_n, atol=1e-12)
     np.testing.assert_array_equal(moved.values[Ln.robot()], it.values[Lo.robot()])
     with pytest.raises(ValueError, match="only grow"):
-        old.transfer(new, moved)
+        old.transfer(new, ws, moved)
 
 
 def test_pyramid_edges_are_unit_tangent_and_evenly_spaced():

@@ -35,14 +35,17 @@ def hovering_box_problem():
                              start_tolerance=0.03)
 
 
-def physics_residuals(mpcc, it):
+def physics_residuals(mpcc, it, ws=None):
     """Newton-Euler residual per step from the solution's forces and its finite-differenced
     motion (not from the solver's own constraint functions)."""
     pb, L = mpcc.problem, mpcc.layout
     z = it.values
     p_world = it.positions[L.point_step] + np.einsum("nij,nj->ni", it.rotations[L.point_step], mpcc.points)
     _, normals = pb.environment.evaluate(p_world)
-    forces = z[L.point(L.LAM_N)][:, None] * normals + np.einsum("nk,nkj->nj", z[L.point(L.LAM_F)], mpcc.edges)
+    if ws is None:  # the edges of the frames at it
+        ws = mpcc.new_workspace()
+        mpcc.refresh_frames(ws, it)
+    forces = z[L.point(L.LAM_N)][:, None] * normals + np.einsum("nk,nkj->nj", z[L.point(L.LAM_F)], ws.edges)
     com = it.positions + np.einsum("tij,j->ti", it.rotations, pb.body.com)
     F = np.tile(pb.body.mass * pb.gravity, (L.n_steps, 1))
     M = np.zeros((L.n_steps, 3))
@@ -255,10 +258,10 @@ def plain_attempts_while_sunk(monkeypatch, depth, retry_depth):
     depths, calls = [], []
     linearize, solve_qp = mpcc.linearize, solver._solve_qp
 
-    def recording_linearize(it, eps):
+    def recording_linearize(ws, it, eps):
         depths.append(-pb.environment.distance(mpcc.world_points(it)).min())
         calls.append([])
-        return linearize(it, eps)
+        return linearize(ws, it, eps)
 
     def recording_qp(H, A, b, C, l, u, last_resort=False):
         calls[-1].append("elastic" if last_resort else "plain")
