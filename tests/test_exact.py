@@ -95,3 +95,20 @@ def test_without_a_mesh_evaluate_exact_is_the_interpolation():
     a, b = grid.evaluate(p), grid.evaluate_exact(p)
     np.testing.assert_array_equal(a[0], b[0])
     np.testing.assert_array_equal(a[1], b[1])
+
+
+def test_contact_normals_at_edges_do_not_swing():
+    """A point touching a convex edge of a box, moved by micrometres: the exact direction
+    p - q swings through the whole normal cone, the contact normal must not."""
+    mesh = shapes.box((0.2, 0.2, 0.2))
+    grid = GridSDF.from_mesh(mesh, 0.01, use_cache=False).attach_mesh(mesh.vertices, mesh.faces)
+    rng = np.random.default_rng(4)
+    edge = np.array([0.05, 0.1, 0.1])  # on the +y/+z edge
+    p = edge + rng.normal(0.0, 1e-6, (200, 3))
+    phi, grad = grid.evaluate_exact(p)
+    expected = np.array([0.0, 1.0, 1.0]) / np.sqrt(2.0)
+    assert np.degrees(np.arccos(np.clip(grad @ expected, -1, 1))).max() < 0.2
+    # Far from the surface the gradient is the exact direction again.
+    far = edge + np.array([0.0, 0.02, 0.005])
+    _, g = grid.evaluate_exact(far[None])
+    np.testing.assert_allclose(g[0], [0.0, 0.02, 0.005] / np.linalg.norm([0.0, 0.02, 0.005]), atol=1e-12)

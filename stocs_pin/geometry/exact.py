@@ -17,8 +17,10 @@ of the nearest feature (face, edge or vertex; Baerentzen and Aanaes 2005), exact
 closed consistently oriented meshes; each pseudo-normal is oriented to agree with the
 grid's gradient, so that the inside-out parts of open scans (which the grid code
 flipped) give the right sign too. Away from the surface (``|phi_grid| > sure``) the grid's
-sign is used. The gradient is ``sign (p - q) / |p - q|`` (``q`` the nearest point), or
-the pseudo-normal where ``p`` lies on the surface.
+sign is used. The gradient is ``sign (p - q) / |p - q|`` (``q`` the nearest point) beyond
+``blend`` (1 mm) from the surface; nearer, it blends linearly into the nearest feature's
+pseudo-normal (the face normal on a face), so that the contact normal of a point touching
+an edge or a vertex does not swing with sub-micrometre moves. The value stays exact.
 """
 
 from __future__ import annotations
@@ -72,15 +74,20 @@ class MeshDistance:
     Args:
         vertices: (n, 3) world vertices, m.
         faces: (m, 3) vertex indices, counter-clockwise seen from outside where known.
+        blend: distance (m) below which the gradient near edges and vertices blends into
+            the nearest feature's pseudo-normal (see :meth:`signed`). Default 1 mm.
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, blend: float = 1e-3):
         import coal
 
         v = np.ascontiguousarray(vertices, dtype=np.float64)
         f = np.ascontiguousarray(faces, dtype=np.int64)
         if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or not len(f):
             raise ValueError(f"MeshDistance needs (n, 3) vertices and (m, 3) faces, got {v.shape}, {f.shape}")
+        if not (np.isfinite(blend) and blend > 0):
+            raise ValueError(f"blend must be a positive distance in m, got {blend!r}")
+        self.blend = float(blend)
         self.vertices, self.faces = v, f
         self.bvh = coal.BVHModelOBBRSS()
         self.bvh.beginModel(len(f), len(v))
@@ -152,7 +159,15 @@ class MeshDistance:
         side = np.einsum("ij,ij->i", diff, normal)
         sign = np.where(np.abs(grid_phi) > sure, np.sign(grid_phi), np.where(side < 0, -1.0, 1.0))
         phi = sign * d
-        on_surface = d <= 1e-12
+        # Within ``blend`` of the surface the direction p - q of a point off an edge or
+        # vertex turns by O(1) when the point moves by O(d): refreshed at every SQP
+        # iterate, such normals never let the balance converge (sofa_pillow: stuck at
+        # 1e-7 for 20 QPs). There the feature's pseudo-normal takes over, blended
+        # linearly in d; on a face both are the face normal.
         with np.errstate(invalid="ignore", divide="ignore"):
-            grad = np.where(on_surface[:, None], normal, sign[:, None] * diff / d[:, None])
+            direction = np.where((d > 0)[:, None], sign[:, None] * diff / d[:, None], normal)
+        w = np.clip(d / self.blend, 0.0, 1.0)[:, None]
+        grad = w * direction + (1.0 - w) * normal
+        norm = np.linalg.norm(grad, axis=1, keepdims=True)
+        grad = np.where(norm > 1e-12, grad / np.where(norm > 1e-12, norm, 1.0), normal)
         return phi, grad
