@@ -31,7 +31,7 @@ def test_distances_equal_coal_own_call():
     mesh = shapes.corner()
     md = MeshDistance(mesh.vertices, mesh.faces)
     p = rng.uniform([0.5, 0.5, -0.05], [0.8, 0.7, 0.2], (300, 3))
-    d, q, _ = md.nearest(p)
+    d, q, _, _ = md.nearest(p)
     bvh = coal.BVHModelOBBRSS()
     bvh.beginModel(len(mesh.faces), len(mesh.vertices))
     bvh.addVertices(mesh.vertices)
@@ -80,7 +80,9 @@ def test_sign_inside_near_edges_and_on_the_surface(wall):
 
 def test_pseudo_normals_of_a_cube():
     mesh = shapes.box((1.0, 1.0, 1.0))
-    face, edge, vertex = pseudo_normals(mesh.vertices, mesh.faces)
+    face, edge, vertex, across, convex = pseudo_normals(mesh.vertices, mesh.faces)
+    assert convex[np.abs(np.einsum("fj,fej->fe", face, across)) < 0.5].all()  # the cube's 90 deg edges
+    assert not convex[np.einsum("fj,fej->fe", face, across) > 0.99].any()  # diagonals of its faces are flat
     # Every vertex normal of a cube points along its corner diagonal.
     np.testing.assert_allclose(vertex, mesh.vertices / np.linalg.norm(mesh.vertices, axis=1, keepdims=True),
                                atol=1e-12)
@@ -107,7 +109,8 @@ def test_contact_normals_at_edges_do_not_swing():
     p = edge + rng.normal(0.0, 1e-6, (200, 3))
     phi, grad = grid.evaluate_exact(p)
     expected = np.array([0.0, 1.0, 1.0]) / np.sqrt(2.0)
-    assert np.degrees(np.arccos(np.clip(grad @ expected, -1, 1))).max() < 0.2
+    # Rounded over 1 mm: micrometre moves turn the normal by ~1e-3 rad, not 45 deg.
+    assert np.degrees(np.arccos(np.clip(grad @ expected, -1, 1))).max() < 0.5
     # Far from the surface the gradient is the exact direction again.
     far = edge + np.array([0.0, 0.02, 0.005])
     _, g = grid.evaluate_exact(far[None])

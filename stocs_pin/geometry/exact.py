@@ -35,7 +35,9 @@ FEATURE_TOLERANCE = 1e-9
 
 def pseudo_normals(vertices: np.ndarray, faces: np.ndarray):
     """Face normals (m, 3), edge pseudo-normals per face edge (m, 3, 3) and angle-weighted
-    vertex pseudo-normals (n, 3), all unit (zero for degenerate features).
+    vertex pseudo-normals (n, 3), all unit (zero for degenerate features); and, per face
+    edge, the normal of the face across it (m, 3, 3; the face's own on a boundary edge)
+    and whether that edge is convex (m, 3).
 
     Edge ``e`` of face ``f`` runs from corner ``e`` to corner ``e + 1``; its pseudo-normal
     is the sum of the normals of the faces sharing it.
@@ -55,12 +57,28 @@ def pseudo_normals(vertices: np.ndarray, faces: np.ndarray):
     vertex = _unit(vertex)
     # Edge normals: the faces on each undirected edge.
     a, b = f, np.roll(f, -1, axis=1)
-    key = np.minimum(a, b) * len(v) + np.maximum(a, b)
-    uniq, inverse = np.unique(key.ravel(), return_inverse=True)
+    key = (np.minimum(a, b) * len(v) + np.maximum(a, b)).ravel()
+    uniq, inverse = np.unique(key, return_inverse=True)
     summed = np.zeros((len(uniq), 3))
     np.add.at(summed, inverse, np.repeat(normal, 3, axis=0))
     edge = _unit(summed)[inverse].reshape(len(f), 3, 3)
-    return normal, edge, vertex
+    # The face across each edge: the other half-edge with the same key (manifold edges).
+    owner = np.repeat(np.arange(len(f)), 3)
+    order = np.argsort(inverse, kind="stable")
+    counts = np.bincount(inverse, minlength=len(uniq))
+    across_face = owner.copy()
+    pairs = order.reshape(-1, 2) if np.all(counts == 2) else None
+    if pairs is None:  # boundary or non-manifold edges: pair only edges seen exactly twice
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        two = np.flatnonzero(counts == 2)
+        pairs = np.stack([order[starts[two]], order[starts[two] + 1]], axis=1)
+    across_face[pairs[:, 0]] = owner[pairs[:, 1]]
+    across_face[pairs[:, 1]] = owner[pairs[:, 0]]
+    across = normal[across_face].reshape(len(f), 3, 3)
+    # Convex where the face's third corner lies under the neighbour's plane.
+    third = tri[:, [2, 0, 1]]  # corner opposite edge e = corner (e + 2) % 3
+    convex = np.einsum("fej,fej->fe", across, third - tri) < -1e-12 * (1.0 + np.abs(tri).max())
+    return normal, edge, vertex, across, convex
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -94,14 +112,23 @@ class MeshDistance:
         self.bvh.addVertices(v)
         self.bvh.addTriangles(f)
         self.bvh.endModel()
-        self.face_normals, self.edge_normals, self.vertex_normals = pseudo_normals(v, f)
+        (self.face_normals, self.edge_normals, self.vertex_normals, self.across_normals,
+         self.convex_edges) = pseudo_normals(v, f)
+        tri = v[f]
+        edge_length = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2)  # edge e: corner e -> e + 1
+        area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        # Altitude onto edge e (from the corner opposite it), and the rounding radius of
+        # convex edges: the blend distance, or less on small triangles.
+        self.altitude = area2[:, None] / np.maximum(edge_length, 1e-300)
+        self.rounding = np.minimum(self.blend, 0.3 * self.altitude.min(axis=1))
         self._coal = coal
         self._point = coal.Sphere(0.0)
         self._request = coal.DistanceRequest()
         self._identity = coal.Transform3s()
 
     def nearest(self, points: np.ndarray):
-        """``(distance (n,), nearest point (n, 3), pseudo-normal of its feature (n, 3))``."""
+        """``(distance (n,), nearest point (n, 3), pseudo-normal of its feature (n, 3),
+        contact normal (n, 3))`` (see :meth:`_feature_normals`)."""
         coal = self._coal
         p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         n = len(p)
@@ -116,9 +143,20 @@ class MeshDistance:
             q[i] = res.getNearestPoint1()
             tri[i] = res.b1
         d = np.linalg.norm(p - q, axis=1)
-        return d, q, self._feature_normals(q, tri)
+        return (d, q, *self._feature_normals(q, tri))
 
-    def _feature_normals(self, q: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    def _feature_normals(self, q: np.ndarray, tri: np.ndarray):
+        """Per nearest point: the pseudo-normal of its feature (face, edge or vertex), for
+        the sign; and a contact normal that turns continuously across convex edges.
+
+        The contact normal is ``normalise(n_f + sum_e w_e n_e)`` over the face's convex
+        edges ``e`` with the normals ``n_e`` of the faces across them and weights
+        ``w_e = max(0, 1 - s_e / r)`` (``s_e`` the in-plane distance of q to the edge,
+        ``r`` the face's rounding radius): at an edge it is the edge's pseudo-normal seen
+        from either face, at a box corner the corner's diagonal, and the face normal
+        beyond ``r`` from any convex edge. Concave edges are not rounded (a box beside a
+        wall keeps the floor's normal).
+        """
         corners = self.vertices[self.faces[tri]]  # (n, 3, 3)
         a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
         n = np.cross(b - a, c - a)
@@ -131,18 +169,24 @@ class MeshDistance:
             ], axis=1) / area2[:, None]
         bary = np.nan_to_num(bary)
         small = bary <= FEATURE_TOLERANCE
-        out = self.face_normals[tri].copy()
+        pseudo = self.face_normals[tri].copy()
         # On an edge: the coordinate of the opposite corner vanishes (edge k+1 -> k+2 is
         # opposite corner k, i.e. edge index (k + 1) % 3).
         on_edge = small.sum(axis=1) == 1
         if on_edge.any():
             k = np.argmax(small[on_edge], axis=1)
-            out[on_edge] = self.edge_normals[tri[on_edge], (k + 1) % 3]
+            pseudo[on_edge] = self.edge_normals[tri[on_edge], (k + 1) % 3]
         at_vertex = small.sum(axis=1) >= 2
         if at_vertex.any():
             k = np.argmax(bary[at_vertex], axis=1)
-            out[at_vertex] = self.vertex_normals[self.faces[tri[at_vertex], k]]
-        return out
+            pseudo[at_vertex] = self.vertex_normals[self.faces[tri[at_vertex], k]]
+        # In-plane distance to edge e = (k + 1) % 3 is bary_k times the altitude onto it.
+        edge_of_corner = np.array([1, 2, 0])
+        s_edge = np.empty_like(bary)
+        s_edge[:, edge_of_corner] = np.clip(bary, 0.0, None) * self.altitude[tri][:, edge_of_corner]
+        w = np.clip(1.0 - s_edge / self.rounding[tri][:, None], 0.0, 1.0) * self.convex_edges[tri]
+        smooth = _unit(self.face_normals[tri] + np.einsum("ne,nej->nj", w, self.across_normals[tri]))
+        return pseudo, smooth
 
     def signed(self, points: np.ndarray, grid_phi: np.ndarray, grid_grad: np.ndarray, sure: float):
         """Exact signed distance and gradient ``(phi (n,), grad (n, 3))``.
@@ -152,22 +196,24 @@ class MeshDistance:
         along the grid gradient.
         """
         p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
-        d, q, normal = self.nearest(p)
+        d, q, normal, contact = self.nearest(p)
         flip = np.einsum("ij,ij->i", normal, grid_grad) < 0
         normal = np.where(flip[:, None], -normal, normal)
+        contact = np.where(flip[:, None], -contact, contact)
         diff = p - q
         side = np.einsum("ij,ij->i", diff, normal)
         sign = np.where(np.abs(grid_phi) > sure, np.sign(grid_phi), np.where(side < 0, -1.0, 1.0))
         phi = sign * d
         # Within ``blend`` of the surface the direction p - q of a point off an edge or
-        # vertex turns by O(1) when the point moves by O(d): refreshed at every SQP
-        # iterate, such normals never let the balance converge (sofa_pillow: stuck at
-        # 1e-7 for 20 QPs). There the feature's pseudo-normal takes over, blended
-        # linearly in d; on a face both are the face normal.
+        # vertex turns by O(1) when the point moves by O(d), and a point touching a convex
+        # edge sees one face's normal or the other's: refreshed at every SQP iterate, such
+        # normals never let the balance converge (sofa_pillow: stuck at 1e-7 for 20 QPs).
+        # There the contact normal, which turns continuously across convex edges, takes
+        # over, blended linearly in d; on a face away from edges both are the face normal.
         with np.errstate(invalid="ignore", divide="ignore"):
-            direction = np.where((d > 0)[:, None], sign[:, None] * diff / d[:, None], normal)
+            direction = np.where((d > 0)[:, None], sign[:, None] * diff / d[:, None], contact)
         w = np.clip(d / self.blend, 0.0, 1.0)[:, None]
-        grad = w * direction + (1.0 - w) * normal
+        grad = w * direction + (1.0 - w) * contact
         norm = np.linalg.norm(grad, axis=1, keepdims=True)
-        grad = np.where(norm > 1e-12, grad / np.where(norm > 1e-12, norm, 1.0), normal)
+        grad = np.where(norm > 1e-12, grad / np.where(norm > 1e-12, norm, 1.0), contact)
         return phi, grad
