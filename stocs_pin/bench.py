@@ -2,9 +2,10 @@
 
 Every task of the folder (:func:`stocs_pin.paper.load_paper_tasks`) is solved with
 ``stocs_options_for(task, oracle, max_outer_iterations=<the file's outer_iterations_max>)``
--- no per-task tuning -- and judged by the independent physics check:
-``success = result.success and verify.check(...).passes(problem, complementarity=
-complementarity_threshold * (1 + 1e-3))``.
+-- no per-task tuning. ``success`` is ``result.success``, which already requires the
+independent check (:mod:`stocs_pin.verify`, with the Coal mesh-level check and the
+tolerances of the run's own options) to pass; ``solver_success`` says whether the loop
+converged, ``physics_pass`` whether the check passed.
 
 - Table II: every task with TAMVO+SD+TS: point counts (ours and the paper's), outer
   iterations, average index points per step, solve time, success, whole-cloud penetration,
@@ -85,14 +86,16 @@ RUN_COLUMNS = [
     "task", "oracle", "loop", "environment", "object", "paper_task", "stand_in", "points", "paper_points",
     "success", "solver_success", "physics_pass", "status", "outer_iterations", "avg_index_points",
     "qps", "time_s", "penetration_m", "complementarity", "balance_force_N", "balance_torque_Nm",
-    "friction_cone_N", "start_error", "goal_error", "message", "result",
+    "friction_cone_N", "dissipation_W", "widest_loaded_gap_m", "loaded_gap_force_N",
+    "mesh_penetration_m", "start_error", "goal_error", "message", "result",
 ]  # fmt: skip
 TABLE2_COLUMNS = [
     "task", "environment", "object", "paper_task", "stand_in", "points", "paper_points",
     "outer_iterations", "paper_outer_iterations", "avg_index_points", "paper_avg_index_points",
     "time_s", "paper_time_s", "reference_time_s", "reference_over_ours", "paper_over_ours",
     "success", "solver_success", "physics_pass", "status", "penetration_m", "complementarity",
-    "balance_force_N", "balance_torque_Nm", "friction_cone_N", "start_error", "goal_error",
+    "balance_force_N", "balance_torque_Nm", "friction_cone_N", "dissipation_W", "widest_loaded_gap_m", "loaded_gap_force_N",
+    "mesh_penetration_m", "start_error", "goal_error",
     "qps", "message",
 ]  # fmt: skip
 
@@ -122,7 +125,7 @@ def run_one(ptask: PaperTask, kind: OracleKind, out_dir: Path | None, verbose: i
     """
     from .sqp import SQPOptions
     from .stocs import solve
-    from .verify import check
+    from .verify import CHECK_FAILED
 
     row = _task_row(ptask, kind.value)
     # Logging only (never a solver setting): one line per outer iteration into the run's
@@ -144,7 +147,8 @@ def run_one(ptask: PaperTask, kind: OracleKind, out_dir: Path | None, verbose: i
         logging.getLogger("stocs_pin").addHandler(handler)
     t0 = time.perf_counter()
     try:
-        result = solve(problem, ptask.points, options)
+        result = solve(problem, ptask.points, options, object_mesh=ptask.task.mesh,
+                       environment_parts=ptask.task.environment_parts)
     except Exception as exc:  # noqa: BLE001 - a crash is a recorded failure
         row.update(success=False, solver_success=False, physics_pass=False, status="error",
                    message=f"{type(exc).__name__}: {exc}", time_s=time.perf_counter() - t0,
@@ -157,44 +161,27 @@ def run_one(ptask: PaperTask, kind: OracleKind, out_dir: Path | None, verbose: i
         if handler is not None:
             logging.getLogger("stocs_pin").removeHandler(handler)
             handler.close()
-    phys = check(problem, result, ptask.points)
-    passes = phys.passes(problem, complementarity=ptask.complementarity_threshold * (1 + 1e-3))
+    phys = result.verification  # PhysicsCheck.summary() of the check solve() ran
+    passes = not phys["failures"]
     saved = ""
     if out_dir is not None:
         npz, _ = result.save(Path(out_dir) / "results" / f"{ptask.name}_{kind.value}")
         saved = str(npz.with_suffix(""))
-    message = result.message
-    if result.success and not passes:
-        message += "; physics check failed: " + _failed_checks(phys, problem, ptask)
     row.update(
-        success=bool(result.success and passes), solver_success=bool(result.success),
-        physics_pass=bool(passes), status=result.status, message=message,
+        success=bool(result.success), solver_success=bool(result.success or result.status == CHECK_FAILED),
+        physics_pass=bool(passes), status=result.status, message=result.message,
         outer_iterations=result.outer_iterations,
         avg_index_points=float(np.mean([len(i) for i in result.contact_indices])),
         qps=int(sum(it.sqp_iterations for it in result.iterations)), time_s=float(result.time),
-        penetration_m=phys.penetration, complementarity=phys.complementarity,
-        balance_force_N=phys.balance_force, balance_torque_Nm=phys.balance_torque,
-        friction_cone_N=phys.friction_cone, start_error=phys.start_error, goal_error=phys.goal_error,
+        penetration_m=phys["penetration"], complementarity=phys["complementarity"],
+        balance_force_N=phys["balance_force"], balance_torque_Nm=phys["balance_torque"],
+        friction_cone_N=phys["friction_cone"], dissipation_W=phys["dissipation"],
+        widest_loaded_gap_m=phys["widest_loaded_gap"], loaded_gap_force_N=phys["widest_loaded_gap_force"],
+        mesh_penetration_m=phys.get("mesh_penetration"),
+        start_error=phys["start_error"], goal_error=phys["goal_error"],
         result=saved, iterations=[vars(it).copy() for it in result.iterations],
     )
     return row
-
-
-def _failed_checks(phys, problem, ptask) -> str:
-    bad = []
-    if phys.penetration > 1e-3:
-        bad.append(f"penetration {phys.penetration:.2e} m")
-    if max(phys.balance_force, phys.balance_torque) > 1e-6:
-        bad.append(f"balance {phys.balance_force:.2e} N / {phys.balance_torque:.2e} N m")
-    if phys.friction_cone > 1e-9:
-        bad.append(f"friction cone {phys.friction_cone:.2e} N")
-    if phys.complementarity > ptask.complementarity_threshold * (1 + 1e-3):
-        bad.append(f"complementarity {phys.complementarity:.2e}")
-    if phys.start_error > problem.start_tolerance + 1e-9:
-        bad.append(f"start error {phys.start_error:.2e}")
-    if phys.goal_error > problem.goal_tolerance + 1e-9:
-        bad.append(f"goal error {phys.goal_error:.2e}")
-    return ", ".join(bad) or "?"
 
 
 def _log_path(out_dir, task: str, kind: OracleKind) -> Path:
@@ -779,10 +766,10 @@ def bench_main(argv=None) -> int:
         "## Notes",
         "",
         "- † stand-in object (mesh not available): see the mapping below.",
-        "- Success = `result.success` and `verify.check(...).passes(problem, complementarity="
-        "complementarity_threshold * (1 + 1e-3))` (independent physics check: whole-cloud "
-        "penetration <= 1 mm, balance <= 1e-6 N and N m, friction cones within 1e-6 N, start/goal "
-        "within relaxation).",
+        "- Success = `result.success`: the loop converged and the independent check "
+        "(`stocs_pin.verify`: whole-cloud and Coal mesh-level penetration <= the solver's "
+        "`penetration_tolerance`, balance, friction cones, complementarity, maximal dissipation, "
+        "twists, bounds, start/goal, with tolerances derived from the run's options) passed.",
         "- Mass properties: centre of mass and inertia computed from each mesh with the file's "
         "mass; the file's inertia values are placeholders (SOURCES.md).",
         "- Point counts: ours are sampled with `sample_surface` (n = round(area / resolution^2)) "

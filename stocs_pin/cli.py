@@ -1,6 +1,7 @@
 """Command line: ``stocs-pin``.
 
-Exit codes: 0 success, 1 the solve did not converge, 2 bad input (file, key or value).
+Exit codes: 0 success, 1 the solve did not converge or its plan failed the independent check
+(:mod:`stocs_pin.verify`), 2 bad input (file, key or value).
 """
 
 from __future__ import annotations
@@ -54,8 +55,10 @@ def _solve(args) -> int:
     options = stocs_options_for(task, OracleKind.parse(args.oracle), verbose=not args.quiet)
     if not args.quiet:
         print(f"{task.name}: {task.n_points} points, T = {task.problem.n_steps}, oracle {args.oracle}")
-    result = solve(task.problem, task.points, options)
+    result = solve(task.problem, task.points, options, object_mesh=task.mesh,
+                   environment_parts=task.environment_parts)
     _print_summary(result)
+    _print_check(result)
     if args.out is not None:
         npz, js = result.save(Path(args.out) / task.name)
         if not args.quiet:
@@ -71,11 +74,27 @@ def _print_summary(result) -> None:
           f"{result.complementarity:.1e}, balance {result.balance_force:.1e} N / {result.balance_torque:.1e} N m")
 
 
+def _print_check(result) -> None:
+    """The independent check: 'passed', or every failure with its value and tolerance."""
+    v = result.verification
+    if v is None:
+        print("check       not run")
+        return
+    extra = ""
+    if "mesh_penetration" in v:
+        extra = f", mesh penetration {v['mesh_penetration']:.1e} m (cloud {v['penetration']:.1e} m)"
+    print(f"check       {'passed' if not v['failures'] else 'FAILED'}: widest loaded gap "
+          f"{v['widest_loaded_gap']:.1e} m ({v['widest_loaded_gap_force']:.2g} N){extra}")
+    for failure in v["failures"]:
+        print(f"  failed    {failure}")
+
+
 def _show(args) -> int:
     from .stocs import StocsResult
 
     result = StocsResult.load(args.result)
     _print_summary(result)
+    _print_check(result)
     print("step  position (m)                   quaternion xyzw                      contacts  robot |F| (N)")
     for t, row in enumerate(result.pose_array):
         n_active = len(result.active_contacts()[t][0])

@@ -143,6 +143,9 @@ class StocsResult:
     balance_force: float
     balance_torque: float
     time: float
+    verification: dict | None = None
+    """:meth:`stocs_pin.verify.PhysicsCheck.summary` of the independent check (values,
+    tolerances, failures), or None for a result that was not checked."""
 
     @property
     def poses(self) -> list[pin.SE3]:
@@ -175,6 +178,7 @@ class StocsResult:
             "balance_torque": self.balance_torque,
             "time": self.time,
             "iterations": [asdict(it) for it in self.iterations],
+            "verification": self.verification,
         }
 
     # ------------------------------------------------------------------ I/O
@@ -244,6 +248,7 @@ class StocsResult:
             balance_force=summary["balance_force"],
             balance_torque=summary["balance_torque"],
             time=summary["time"],
+            verification=summary.get("verification"),
         )
 
 
@@ -279,13 +284,23 @@ def solve(
     problem: TrajectoryProblem,
     cloud: np.ndarray,
     options: StocsOptions | None = None,
+    *,
+    object_mesh=None,
+    environment_parts=(),
 ) -> StocsResult:
     """Plan a trajectory with STOCS.
+
+    A plan is successful only when the loop converged **and** the independent check
+    :func:`stocs_pin.verify.check` passes with the tolerances of ``options``; a converged
+    plan that fails it has status ``"check_failed"`` and the failures in its message.
 
     Args:
         problem: the trajectory problem (environment, object, robot contact, start/goal).
         cloud: the object's surface point cloud, (n, 3) in the object frame.
         options: settings (default :class:`StocsOptions`).
+        object_mesh, environment_parts: the object mesh (object frame) and the task's
+            environment parts (:attr:`stocs_pin.tasks.Task.environment_parts`); with both,
+            the check includes the exact Coal mesh-level penetration.
     """
     opts = options or StocsOptions()
     cloud = np.ascontiguousarray(cloud, dtype=np.float64)
@@ -363,8 +378,22 @@ def solve(
             if sqp_res.status is Status.INFEASIBLE:
                 status, message = Status.INFEASIBLE, f"inner problem locally infeasible: {sqp_res.message}"
                 break
-    return _result(problem, mpcc, it, index_sets, history, logs, closest, success, status, message,
-                   time.perf_counter() - t_start, cloud)
+    result = _result(problem, mpcc, it, index_sets, history, logs, closest, success, status, message,
+                     time.perf_counter() - t_start, cloud)
+    return _verified(problem, result, cloud, opts, object_mesh, environment_parts)
+
+
+def _verified(problem, result: StocsResult, cloud, opts, object_mesh, environment_parts) -> StocsResult:
+    """Attach the independent check; a converged plan that fails it is not a success."""
+    from .verify import CHECK_FAILED, check
+
+    physics = check(problem, result, cloud, opts, mesh=object_mesh, environment_parts=environment_parts)
+    result.verification = physics.summary()
+    if result.success and not physics.passes():
+        result.success, result.status = False, CHECK_FAILED
+        result.message = "converged, but the independent check failed: " + "; ".join(
+            str(f) for f in physics.failures())
+    return result
 
 
 def sinking_test(closest: ClosestPoints, mpcc: InnerMPCC, limit: float, start_depth: float,
