@@ -8,6 +8,7 @@ from stocs_pin.geometry.sdf import HalfSpace
 from stocs_pin.mpcc import InnerMPCC
 from stocs_pin.problem import Bounds, RigidObject, RobotContact, TrajectoryProblem
 from stocs_pin.sqp import ScholtesOptions, SQPOptions, SQPSolver, Status
+from stocs_pin.verify import Tolerances
 
 SIDE = 0.05
 MASS = 0.1
@@ -64,9 +65,18 @@ def physics_residuals(mpcc, it):
     return np.abs(F).max(), np.abs(M).max(), forces
 
 
+#: The inner-solver tests ask for complementarity 1e-6, below the 1e-4 default.
+TIGHT = SQPOptions(scholtes=ScholtesOptions(eps_min=1e-6))
+
+
+def complementarity_tolerance(mpcc, options=TIGHT) -> float:
+    """What a converged solve guarantees for ``lam * phi``: eps_min plus the SQP's scaled
+    row tolerance (stocs_pin.verify derives it from the options, as for a whole plan)."""
+    return Tolerances.from_options(mpcc.problem, options).complementarity
+
+
 def solve(pb, options=None):
-    # The inner-solver tests ask for complementarity 1e-6, below the 1e-4 default.
-    options = options or SQPOptions(scholtes=ScholtesOptions(eps_min=1e-6))
+    options = options or TIGHT
     mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
     result = SQPSolver(options).solve(mpcc, mpcc.initial_iterate())
     return mpcc, result
@@ -102,7 +112,7 @@ def test_box_at_rest_quasi_dynamic():
     f_res, m_res, _ = physics_residuals(mpcc, res.iterate)
     assert f_res <= 1e-6 and m_res <= 1e-6
     assert np.abs(res.iterate.positions[:, 2]).max() <= 1e-4
-    assert res.residuals.complementarity <= 1e-6 * (1 + 1e-3)
+    assert res.residuals.complementarity <= complementarity_tolerance(mpcc)
 
 
 def test_box_push_slides_with_friction_on_the_cone_opposing_motion():
@@ -120,7 +130,7 @@ def test_box_push_slides_with_friction_on_the_cone_opposing_motion():
     phi = pb.environment.distance(p_world)
     assert phi.min() >= -1e-9
     lam_n = z[L.point(L.LAM_N)]
-    assert np.max(lam_n * np.maximum(phi, 0)) <= 1e-6 * (1 + 1e-3)
+    assert np.max(lam_n * np.maximum(phi, 0)) <= complementarity_tolerance(mpcc)
     # Sliding steps: friction of loaded points lies on the cone boundary and opposes the
     # point's velocity (finite-differenced from the poses).
     moving = L.point_step >= 1
@@ -167,16 +177,14 @@ def test_an_infeasible_stage_stops_when_the_violation_stalls():
     pb = box_problem([0.5, 0.5, 0.1])
     options = SQPOptions(max_iterations=60, stall_window=3, stall_decrease=0.05)
     mpcc, res = solve(pb, options)
-    assert not res.converged
-    if res.status is Status.INFEASIBLE and res.message.startswith("stalled"):
-        assert res.iterations < 60
-        elastic = [g.qp_mode == "elastic" for g in res.log]
-        assert all(elastic[-3:])
-        # The stopping merit is <= the last logged one (the last step was accepted).
-        merits = [g.merit for g in res.log]
-        assert merits[-1] > (1 - 0.05) * merits[-3]
-    else:
-        assert res.status in (Status.INFEASIBLE, Status.NUMERICAL_FAILURE), res.status
+    # The stall test itself must be what stopped it (not the budget, not another failure).
+    assert res.status is Status.INFEASIBLE and res.message.startswith("stalled"), (res.status, res.message)
+    assert res.iterations < 60
+    elastic = [g.qp_mode == "elastic" for g in res.log]
+    assert all(elastic[-3:])
+    # The stopping merit is <= the last logged one (the last step was accepted).
+    merits = [g.merit for g in res.log]
+    assert merits[-1] > (1 - 0.05) * merits[-3]
 
 
 def test_interrupt_shortens_the_flagged_step_and_hands_it_back():

@@ -8,7 +8,7 @@ from stocs_pin.oracle import OracleKind
 from stocs_pin.problem import TrajectoryProblem
 from stocs_pin.stocs import StocsResult, solve, stocs_options_for
 from stocs_pin.tasks import load_builtin
-from stocs_pin.verify import check
+from stocs_pin.verify import CHECK_FAILED, check, check_task
 
 TASKS = ["box_push", "box_pivot", "ltool_rotate", "sphere_roll", "blob_pivot"]
 
@@ -26,15 +26,27 @@ def solved():
 def test_builtin_task_solves_and_the_physics_holds(solved, name):
     task, result = solved[name]
     assert result.success, result.message
-    phys = check(task.problem, result, task.points)
-    assert phys.penetration <= 1e-3, phys
-    assert phys.balance_force <= 1e-6 and phys.balance_torque <= 1e-6, phys
-    assert phys.friction_cone <= 1e-9, phys
-    assert phys.complementarity <= 1e-4 * (1 + 1e-3), phys
-    assert phys.start_error <= task.problem.start_tolerance + 1e-9, phys
-    assert phys.goal_error <= task.problem.goal_tolerance + 1e-9, phys
+    # The independent check, with the tolerances of the options the solver used and the
+    # exact (Coal) mesh-level penetration.
+    phys = check_task(task, result, stocs_options_for(task))
+    assert phys.failures() == [], "\n".join(phys.report())
+    assert phys.mesh is not None and phys.mesh.max_penetration <= stocs_options_for(task).penetration_tolerance
+    # solve() ran the same check (without the meshes) and recorded it.
+    assert result.verification is not None and result.verification["failures"] == []
     # The solver's own report agrees with the independent check.
     assert result.penetration == pytest.approx(phys.penetration, abs=1e-9)
+
+
+def test_a_converged_plan_that_fails_the_check_is_not_a_success():
+    """box_push converges, but checked against a mesh 10 % larger than the cloud's, the
+    object sinks into the table: solve() must call that a failure and say why."""
+    task = load_builtin("box_push")
+    result = solve(task.problem, task.points, stocs_options_for(task), object_mesh=task.mesh.scaled(1.1),
+                   environment_parts=task.environment_parts)
+    assert not result.success
+    assert result.status == CHECK_FAILED
+    assert "mesh_penetration" in result.message
+    assert any(f.startswith("mesh_penetration") for f in result.verification["failures"])
 
 
 def test_result_round_trip_is_exact(solved, tmp_path):
@@ -49,7 +61,8 @@ def test_result_round_trip_is_exact(solved, tmp_path):
         for a, b in zip(ha, hb):
             np.testing.assert_array_equal(a, b)
     assert back.summary() == result.summary()
-    assert [p.isApprox(q, 0.0) for p, q in zip(back.poses, result.poses)]
+    assert all(p.isApprox(q, 0.0) for p, q in zip(back.poses, result.poses))
+    assert back.verification == result.verification and back.verification is not None
 
 
 def test_index_sets_only_grow(solved):
@@ -86,10 +99,14 @@ def test_a_reported_success_is_always_physical(kind):
     task = load_builtin("box_push")
     # Two outer iterations keep the test short (MVO and TAMVO need ~7 and ~14 here, with
     # QPs of ~10 points per step costing ~1 s each).
-    result = solve(task.problem, task.points, stocs_options_for(task, kind, max_outer_iterations=2))
-    if result.success:
-        assert check(task.problem, result, task.points).passes(task.problem, complementarity=1e-4 * (1 + 1e-3))
-    else:
+    options = stocs_options_for(task, kind, max_outer_iterations=2)
+    result = solve(task.problem, task.points, options)
+    # Checked whatever the outcome: success means converged AND the check passes.
+    phys = check(task.problem, result, task.points, options)
+    assert result.success == (result.status == "converged")
+    assert result.success == (phys.passes() and result.status in ("converged", CHECK_FAILED)), phys.failures()
+    assert result.verification["failures"] == [str(f) for f in phys.failures()]
+    if not result.success:
         assert result.message
 
 
