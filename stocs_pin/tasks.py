@@ -68,7 +68,10 @@ Schema (SI units: m, kg, s, N, rad; all paths relative to the task file)
 Unknown keys or tables are errors at every level (with a "did you mean" hint).
 
 Checks beyond types and shapes: unit quaternions, positive mass, non-negative frictions,
-matching robot point and normal counts, existing files, start and goal positions inside
+matching robot point and normal counts, robot contacts on the object's surface and pushing
+into it (:func:`_check_robot_contacts`: within ``ROBOT_CONTACT_TOLERANCE`` = 1 mm of the
+mesh, normals into the object; for a point cloud, within two cloud spacings and not
+tangent), existing files, start and goal positions inside
 ``[bounds] position``, and start and goal poses that do not penetrate the environment: the
 environment's signed distance on the object's point cloud at the pose must be at least
 ``-max(tolerance, 1e-6)`` m, with ``tolerance`` the pose's ``start_tolerance`` /
@@ -126,6 +129,11 @@ TASKS_DIR = MODELS_DIR / "tasks"
 QUATERNION_TOLERANCE = 1e-6
 #: Smallest penetration tolerance of the start/goal check, m (absorbs round-off).
 MIN_PENETRATION_TOLERANCE = 1e-6
+#: Largest distance of a robot contact point from the object's mesh surface, m.
+ROBOT_CONTACT_TOLERANCE = 1e-3
+#: For a point-cloud object, a robot contact point may be this many cloud spacings (the
+#: median nearest-neighbour distance of the cloud) from its nearest cloud point.
+ROBOT_CONTACT_SPACINGS = 2.0
 
 
 class TaskError(ValueError):
@@ -632,6 +640,52 @@ def _read_robot(reader: _Reader) -> RobotContact:
     return RobotContact(points=points, normals=normals, friction=friction)
 
 
+def _check_robot_contacts(label: str, robot: RobotContact, mesh: TriangleMesh | None, points: np.ndarray):
+    """Robot contacts must lie on the object's surface and push into it.
+
+    Mesh object: each contact point within ``ROBOT_CONTACT_TOLERANCE`` of the mesh surface,
+    and its normal with a negative dot product with the outward normal of the closest face
+    (the robot pushes into the object). Point-cloud object (no surface orientation is
+    known): each point within ``ROBOT_CONTACT_SPACINGS`` cloud spacings of its nearest
+    cloud point, and its normal not tangent to the cloud there (|n . local normal| >=
+    cos 60 deg, the local normal being the principal axis of least variance of the 16
+    nearest cloud points).
+    """
+    if mesh is not None:
+        # Exact closest points on all faces, vectorised (one helper for the whole package).
+        from .paper import closest_points_on_mesh
+
+        _, _, distance, face_normal = closest_points_on_mesh(mesh, robot.points)
+        for j in range(robot.n_points):  # a handful of contacts
+            where = f"{label}: [robot] contact {j + 1} (point {robot.points[j].round(6).tolist()})"
+            if not distance[j] <= ROBOT_CONTACT_TOLERANCE:
+                raise TaskError(f"{where} is {distance[j] * 1e3:.3f} mm from the object's surface "
+                                f"(allowed {ROBOT_CONTACT_TOLERANCE * 1e3:g} mm)")
+            if not robot.normals[j] @ face_normal[j] < 0.0:
+                raise TaskError(f"{where} normal {robot.normals[j].round(6).tolist()} does not point into "
+                                f"the object (outward surface normal there {face_normal[j].round(6).tolist()})")
+        return
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points)
+    k = min(16, len(points))
+    spacing = float(np.median(tree.query(points, k=2)[0][:, 1])) if len(points) > 1 else 0.0
+    allowed = max(ROBOT_CONTACT_SPACINGS * spacing, MIN_PENETRATION_TOLERANCE)
+    distance, nearest = tree.query(robot.points, k=k)
+    distance, nearest = np.atleast_2d(distance), np.atleast_2d(nearest)
+    for j in range(robot.n_points):
+        where = f"{label}: [robot] contact {j + 1} (point {robot.points[j].round(6).tolist()})"
+        if not distance[j, 0] <= allowed:
+            raise TaskError(f"{where} is {distance[j, 0] * 1e3:.3f} mm from the nearest cloud point "
+                            f"(allowed {allowed * 1e3:.3g} mm = {ROBOT_CONTACT_SPACINGS:g} cloud spacings)")
+        if k >= 3:
+            local = points[nearest[j]] - points[nearest[j]].mean(axis=0)
+            normal = np.linalg.svd(local, full_matrices=False)[2][-1]
+            if abs(robot.normals[j] @ normal) < 0.5:
+                raise TaskError(f"{where} normal {robot.normals[j].round(6).tolist()} is tangent to the "
+                                f"object's cloud there (local surface normal {normal.round(3).tolist()})")
+
+
 def _read_bounds(reader: _Reader) -> Bounds:
     default = Bounds()
     kwargs = {}
@@ -742,6 +796,8 @@ def load_task(path: str | os.PathLike, *, cache_dir: str | os.PathLike | None = 
     goal = section("goal", _POSE_KEYS).placement()
     robot = _read_robot(section("robot", _ROBOT_KEYS)) if "robot" in data else None
     body, points, mesh = _read_object(section("object", _OBJECT_KEYS), base)
+    if robot is not None:
+        _check_robot_contacts(label, robot, mesh, points)
     parts = _read_environment(label, data["environment"], base, cache_dir)
     environment = parts[0].sdf if len(parts) == 1 else Union([p.sdf for p in parts])
 

@@ -10,6 +10,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from stocs_pin.geometry.mesh import load_mesh
+from stocs_pin.geometry.pointcloud import sample_surface
 from stocs_pin.geometry.sdf import Box, HalfSpace, Union
 from stocs_pin.problem import TrajectoryProblem
 from stocs_pin.tasks import (
@@ -190,9 +192,8 @@ def test_defaults_relative_paths_and_explicit_inertia(tmp_path):
 
 
 def test_point_cloud_object(tmp_path):
-    rng = np.random.default_rng(0)
-    cloud = rng.uniform(-0.02, 0.02, (200, 3))
-    cloud[:, 2] = np.abs(cloud[:, 2])
+    # The surface of the 5 cm box (the robot contacts of base_task lie on its -x face).
+    cloud = sample_surface(load_mesh(OBJECTS / "box.obj"), 0.005, seed=0)
     np.save(tmp_path / "cloud.npy", cloud)
     data = base_task()
     data["object"] = {"points": "cloud.npy", "mass": 0.1, "com": [0.0, 0.0, 0.01],
@@ -205,6 +206,24 @@ def test_point_cloud_object(tmp_path):
     assert task.mesh is None
     np.testing.assert_array_equal(task.points, cloud)
     assert task.problem.body.size == pytest.approx(np.linalg.norm(np.ptp(cloud, axis=0)))
+
+
+def test_robot_contacts_of_a_point_cloud_object_are_validated(tmp_path):
+    cloud = sample_surface(load_mesh(OBJECTS / "box.obj"), 0.005, seed=0)
+    np.save(tmp_path / "cloud.npy", cloud)
+    data = base_task()
+    data["object"] = {"points": "cloud.npy", "mass": 0.1, "com": [0.0, 0.0, 0.0],
+                      "inertia": np.diag([1e-5] * 3).tolist()}  # fmt: skip
+    load_task(write(tmp_path, data, "cloud.toml"))  # on the -x face, pushing +x: fine
+    data["robot"]["points"][1] = [-0.04, 0.01, 0.0]  # 15 mm off the face
+    with pytest.raises(TaskError, match=r"cloud\.toml: \[robot\] contact 2 .* from the nearest cloud point"):
+        load_task(write(tmp_path, data, "cloud.toml"))
+    data = base_task()
+    data["object"] = {"points": "cloud.npy", "mass": 0.1, "com": [0.0, 0.0, 0.0],
+                      "inertia": np.diag([1e-5] * 3).tolist()}  # fmt: skip
+    data["robot"]["normals"][0] = [0.0, 1.0, 0.0]  # along the face
+    with pytest.raises(TaskError, match=r"\[robot\] contact 1 .* is tangent to the object's cloud"):
+        load_task(write(tmp_path, data, "cloud.toml"))
 
 
 def test_box_environment_with_orientation(tmp_path):
@@ -284,6 +303,8 @@ BAD = {
     "odd friction edges": ([(("settings", "friction_edges"), 5)], r"\[settings\] friction_edges must be even"),
     "robot count mismatch": ([(("robot", "normals"), [[1, 0, 0]])], r"\[robot\] points and normals must have the same count, got 2 points and 1 normals"),
     "zero robot normal": ([(("robot", "normals"), [[1, 0, 0], [0, 0, 0]])], r"\[robot\] normals must be non-zero vectors \(row 2\)"),
+    "robot contact off the object": ([(("robot", "points"), [[-0.025, 0.0, 0.0], [-0.5, 0.01, 0.0]])], r"\[robot\] contact 2 \(point \[-0\.5, 0\.01, 0\.0\]\) is 475\.000 mm from the object's surface \(allowed 1 mm\)"),
+    "robot normal pointing out": ([(("robot", "normals"), [[1, 0, 0], [-1, 0, 0]])], r"\[robot\] contact 2 .* normal \[-1\.0, 0\.0, 0\.0\] does not point into the object"),
     "missing mesh file": ([(("object", "mesh"), "nope/missing.obj")], r"\[object\] mesh file 'nope/missing\.obj' not found"),
     "missing env mesh": ([(("environment", 0), {"type": "mesh", "mesh": "gone.obj"})], r"\[\[environment\]\] #1 \(mesh\) mesh file 'gone\.obj' not found"),
     "mesh and points": ([(("object", "points"), "cloud.npy")], r"\[object\] needs exactly one of mesh"),
