@@ -310,6 +310,43 @@ def _coal_geometry(part):
     raise ValueError(f"environment part of kind {part.kind!r} ({type(sdf).__name__}) has no Coal geometry")
 
 
+def _sampled_depth(samples_world: np.ndarray, part, bvh) -> float:
+    """Deepest penetration of world ``samples`` into a mesh part: exact distances to the
+    mesh (Coal), signs from the part's SDF away from the surface.
+
+    Candidates are the samples whose SDF value is below half a grid cell (the grid's
+    interpolation error is below that: the trilinear interpolant of a kink lies within a
+    quarter cell of it). For each, Coal gives the exact distance ``d`` and nearest mesh
+    point ``q``; the point is inside when the SDF is negative at ``q + 1.5 h u``
+    (``u = (p - q) / d``, ``h`` the grid spacing): 1.5 cells from the surface on the
+    point's side, where the grid's sign is reliable (for an exact SDF: at ``p`` itself).
+    """
+    import coal
+
+    sdf = part.sdf
+    h = float(getattr(sdf, "resolution", 0.0))
+    phi = sdf.distance(samples_world)
+    candidates = samples_world[phi < 0.5 * h] if h > 0 else samples_world[phi < 0.0]
+    if not len(candidates):
+        return 0.0
+    probe = coal.Sphere(1e-12)
+    request, identity = coal.DistanceRequest(), coal.Transform3s()
+    distance = np.empty(len(candidates))
+    nearest = np.empty((len(candidates), 3))
+    for i, p in enumerate(candidates):  # Coal's exact point-to-mesh query, ~20 us each
+        res = coal.DistanceResult()
+        distance[i] = coal.distance(probe, coal.Transform3s(np.eye(3), p), bvh, identity, request, res)
+        nearest[i] = res.getNearestPoint2()
+    distance = np.maximum(distance, 0.0)
+    if h > 0:
+        u = (candidates - nearest) / np.maximum(distance, 1e-300)[:, None]
+        inside = sdf.distance(nearest + 1.5 * h * u) < 0.0
+    else:
+        inside = sdf.distance(candidates) < 0.0
+    inside &= distance > 0.0
+    return float(distance[inside].max()) if inside.any() else 0.0
+
+
 def _collides(obj, T_obj, geom, T_geom) -> bool:
     import coal
 
@@ -318,32 +355,7 @@ def _collides(obj, T_obj, geom, T_geom) -> bool:
     return coal.collide(obj, T_obj, geom, T_geom, request, result) > 0
 
 
-def _directional_depth(obj, R, x, geom, T_geom, direction, reach: float, resolution: float) -> float:
-    """Smallest translation along ``direction`` that separates the object, by bisection on
-    Coal's exact boolean BVH-BVH test; ``inf`` if ``reach`` (doubled 4 times) is not enough."""
-    import coal
-
-    def free(t):
-        return not _collides(obj, coal.Transform3s(R, x + t * direction), geom, T_geom)
-
-    hi = reach
-    for _ in range(5):
-        if free(hi):
-            break
-        hi *= 2.0
-    else:
-        return math.inf
-    lo = 0.0
-    while hi - lo > resolution:
-        mid = 0.5 * (lo + hi)
-        if free(mid):
-            hi = mid
-        else:
-            lo = mid
-    return hi
-
-
-def mesh_check(mesh, placements, environment_parts, resolution: float = 1e-6) -> MeshCheck:
+def mesh_check(mesh, placements, environment_parts, surface_resolution: float = 1e-3) -> MeshCheck:
     """Distances and penetration depths of the object ``mesh`` against the environment.
 
     Args:
@@ -353,25 +365,30 @@ def mesh_check(mesh, placements, environment_parts, resolution: float = 1e-6) ->
         environment_parts: the :class:`~stocs_pin.tasks.EnvironmentPart` s of the task
             (half-spaces, boxes, spheres and capsules as Coal shapes, meshes as
             ``coal.BVHModelOBBRSS``).
-        resolution: bisection resolution of the mesh-mesh depth, m.
+        surface_resolution: spacing of the object-surface samples used against mesh
+            parts, m.
 
     What the numbers are (measured on coal 3.0.3):
 
     - distance: ``coal.distance`` between the object's BVH and the part, exact (>= 0 when
-      separate).
+      separate; 0 when they intersect).
     - penetration against a half-space, box, sphere or capsule: ``coal.collide`` with
       contacts, one per intersecting object triangle (GJK/EPA against the convex shape);
       the depth is the largest triangle depth, i.e. the translation that separates the
       deepest triangle from the part. Against a half-space and a sphere it equals the depth
       of the deepest point of the object's surface; against a box it is at least that.
-    - penetration against a mesh part: Coal's BVH-BVH collision reports the intersection
-      exactly but no usable depth (its contacts carry ``penetration_depth`` values such as
-      -0.55 m unrelated to the overlap). The depth reported is the *directional*
-      penetration depth -- the smallest translation that separates the meshes along the
-      best of the 6 axis directions and the part's SDF normal at the object's centre,
-      found by bisection (``resolution``) on the exact boolean test: an upper bound of the
-      translational penetration depth, exact when the separating direction is one of
-      those (a flat face pressed into a flat surface, a box into a box).
+      Exact to round-off (tested on boxes at known heights and depths).
+    - penetration against a mesh part: Coal's BVH-BVH collision tells exactly *whether*
+      the meshes' triangles intersect, but gives no usable depth (its contacts carry
+      ``penetration_depth`` values such as -0.55 m unrelated to the overlap, and a
+      negative ``security_margin`` does not give one either), and an open mesh (a sofa)
+      can hide the object behind its surface without any triangle crossing. The depth is
+      therefore the deepest of the object's mesh vertices and of its surface sampled at
+      ``surface_resolution`` (area-uniform), each with its exact distance to the mesh
+      (Coal) and the sign of :func:`_sampled_depth`. It is a lower bound of the deepest
+      surface point's depth, short of it by at most the sampling gap times the slope of
+      the penetrating feature (an environment edge poking into a face between samples);
+      exact for flat faces and for penetrating object vertices.
     """
     import coal
 
@@ -391,9 +408,12 @@ def mesh_check(mesh, placements, environment_parts, resolution: float = 1e-6) ->
         nan = np.full(T, np.nan)
         return MeshCheck(nan, nan.copy(), part_of)
     obj = _bvh(mesh.vertices, mesh.faces)
-    reach = float(np.linalg.norm(mesh.extents))
     geoms = [_coal_geometry(p) for p in environment_parts]
-    centre_local = 0.5 * (mesh.vertices.min(axis=0) + mesh.vertices.max(axis=0))
+    samples = None
+    if any(is_mesh for _, _, is_mesh in geoms):
+        from .geometry.pointcloud import sample_surface
+
+        samples = np.concatenate([mesh.vertices, sample_surface(mesh, surface_resolution, seed=0)])
     for t in range(T):  # a loop over time steps and parts; Coal does the triangles
         R, x = rotations[t], positions[t]
         T_obj = coal.Transform3s(R, x)
@@ -404,13 +424,9 @@ def mesh_check(mesh, placements, environment_parts, resolution: float = 1e-6) ->
             if is_mesh:
                 if _collides(obj, T_obj, geom, T_geom):
                     d = 0.0
-                    _, grad = environment_parts[j].sdf.evaluate((R @ centre_local + x)[None])
-                    candidates = list(np.eye(3)) + list(-np.eye(3))
-                    g = grad[0]
-                    if np.all(np.isfinite(g)) and np.linalg.norm(g) > 0:
-                        candidates.append(g / np.linalg.norm(g))
-                    depth = min(_directional_depth(obj, R, x, geom, T_geom, u, reach, resolution)
-                                for u in candidates)
+                depth = _sampled_depth(samples @ R.T + x, environment_parts[j], geom)
+                if depth > 0.0:
+                    d = 0.0
             else:
                 c_req = coal.CollisionRequest()
                 c_req.enable_contact = True

@@ -262,11 +262,22 @@ ENVIRONMENTS = {
 }
 
 
-@pytest.mark.parametrize("kind", list(ENVIRONMENTS))
+@pytest.fixture(scope="module")
+def baked_slab(tmp_path_factory):
+    """The slab as a task's mesh part: a grid SDF baked from the mesh (5 mm cells)."""
+    from stocs_pin.geometry.grid import GridSDF
+
+    slab = shapes.box([0.3, 0.3, 0.1]).transformed(np.eye(3), [0.0, 0.0, -0.05])
+    sdf = GridSDF.from_mesh(slab, 0.005, cache_dir=tmp_path_factory.mktemp("grid"))
+    return mesh_part(slab, sdf)
+
+
+@pytest.mark.parametrize("kind", [*ENVIRONMENTS, "baked mesh"])
 @pytest.mark.parametrize("height", [0.02, 1e-4, -1e-4, -2.5e-3])
-def test_mesh_check_of_a_box_at_a_known_height(kind, height):
+def test_mesh_check_of_a_box_at_a_known_height(kind, height, baked_slab):
     """Bottom face ``height`` above (< 0: below) the top surface z = 0."""
-    result = mesh_check(BOX_MESH, at(HALF + height), [ENVIRONMENTS[kind]])
+    part = baked_slab if kind == "baked mesh" else ENVIRONMENTS[kind]
+    result = mesh_check(BOX_MESH, at(HALF + height), [part])
     if height > 0:
         assert result.distance[0] == pytest.approx(height, abs=1e-9)
         assert result.penetration[0] == 0.0
@@ -323,7 +334,15 @@ def test_an_edge_poking_between_cloud_points_is_caught_by_the_mesh_check_only(as
     cloud_only = check(pb, r, CLOUD)
     assert cloud_only.penetration == 0.0  # every corner is clear of the ridge
     with_mesh = check(pb, r, CLOUD, mesh=BOX_MESH, environment_parts=[part])
-    assert with_mesh.mesh.penetration == pytest.approx(np.full(T, depth), abs=2e-6)
+    if as_mesh:
+        # The deepest point of the bottom face, above the ridge, is depth sin(45 deg) from
+        # the ridge's faces (found on the 1 mm surface samples, a few um short at most).
+        expected, atol = depth / np.sqrt(2), 2e-5
+    else:
+        # Coal's EPA: the translation separating the deepest bottom triangle from the box.
+        expected, atol = depth, 1e-9
+    assert with_mesh.mesh.penetration == pytest.approx(np.full(T, expected), abs=atol)
+    assert with_mesh.mesh.penetration.max() <= depth + 1e-9
     bad = failed(with_mesh)
-    assert "mesh_penetration" in bad and "penetration" not in bad  # 2 mm > the solver's 1 mm
-    assert bad["mesh_penetration"].value == pytest.approx(depth, abs=2e-6)
+    assert "mesh_penetration" in bad and "penetration" not in bad  # above the solver's 1 mm
+    assert bad["mesh_penetration"].value == pytest.approx(expected, abs=atol)
