@@ -401,11 +401,22 @@ def _markdown(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
+def _loaded_gap(row: dict) -> str:
+    """The widest gap a force above 1 % of the weight acts across, with that force."""
+    gap = row.get("widest_loaded_gap_m")
+    if gap is None or gap == "":
+        return _fmt(None)
+    gap = float(gap)
+    if not np.isfinite(gap):
+        return "none loaded"
+    return f"{gap:.1e} ({float(row.get('loaded_gap_force_N') or 0.0):.2g} N)"
+
+
 def markdown_table2(rows: list[dict]) -> str:
     header = ["Environment", "Object", "Task", "# Point (ours / paper)", "Outer iters (ours / paper)",
               "Index points (ours / paper)", "Time ours (s)", "Time paper (s)", "Time reference (s)",
-              "reference / ours", "paper / ours", "Success", "Penetration (m)", "Compl.",
-              "Balance F (N)", "Balance τ (N m)"]  # fmt: skip
+              "reference / ours", "paper / ours", "Success", "Penetration (m)", "Mesh penetr. (m)",
+              "Widest loaded gap (m)", "Compl.", "Balance F (N)", "Balance τ (N m)"]  # fmt: skip
     body = []
     for r in rows:
         obj = r["object"] + (" †" if r["stand_in"] else "")
@@ -419,6 +430,7 @@ def markdown_table2(rows: list[dict]) -> str:
             _fmt(r["reference_over_ours"], ".1f") + ("x" if r["reference_over_ours"] else ""),
             _fmt(r["paper_over_ours"], ".1f") + ("x" if r["paper_over_ours"] else ""),
             _fmt(bool(r["success"])), _fmt(r.get("penetration_m"), ".1e"),
+            _fmt(r.get("mesh_penetration_m"), ".1e"), _loaded_gap(r),
             _fmt(r.get("complementarity"), ".1e"), _fmt(r.get("balance_force_N"), ".1e"),
             _fmt(r.get("balance_torque_Nm"), ".1e"),
         ])  # fmt: skip
