@@ -346,3 +346,24 @@ def test_an_edge_poking_between_cloud_points_is_caught_by_the_mesh_check_only(as
     bad = failed(with_mesh)
     assert "mesh_penetration" in bad and "penetration" not in bad  # above the solver's 1 mm
     assert bad["mesh_penetration"].value == pytest.approx(expected, abs=atol)
+
+
+def test_velocity_angular_velocity_and_position_bounds_fail_by_their_excess():
+    bounds = Bounds(position=np.array([[-1.0, -1.0, -1.0], [0.004, 1.0, 1.0]]),
+                    velocity=np.array([[-0.02] * 3, [0.02] * 3]), angular_velocity=0.1)
+    pb = replace(problem(goal_x=0.003), bounds=bounds)
+    r = sliding_result(pb, 0.03, +1.0)  # 3 cm/s > 2 cm/s; ends at x = 9 mm > 4 mm
+    bad = failed(check(pb, r, CLOUD))
+    assert bad["velocity_bound"].value == pytest.approx(0.01, rel=1e-9)
+    assert bad["position_bound"].value == pytest.approx(0.009 - 0.004, rel=1e-9)
+    assert "angular_velocity_bound" not in bad
+    # Turning at 0.2 rad/s about z: twice the angular bound.
+    positions = np.tile([0.0, 0.0, HALF], (T, 1))
+    r = resting(pb)
+    rotations = [pin.exp3(np.array([0.0, 0.0, 0.2 * pb.dt * t])) for t in range(T)]
+    r.pose_array = np.array([pin.SE3ToXYZQUAT(pin.SE3(Rt, x)) for Rt, x in zip(rotations, positions)])
+    r.twists[1:, 5] = 0.2
+    physics = check(pb, r, CLOUD)
+    bad = failed(physics)
+    assert bad["angular_velocity_bound"].value == pytest.approx(0.1, rel=1e-9)
+    assert physics.twist_angular <= 1e-12  # the twists agree with the rotating poses
