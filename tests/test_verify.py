@@ -12,7 +12,7 @@ import pinocchio as pin
 import pytest
 
 from stocs_pin.geometry import shapes
-from stocs_pin.geometry.sdf import Box, HalfSpace, Sphere, Union
+from stocs_pin.geometry.sdf import Box, HalfSpace, Sphere
 from stocs_pin.problem import Bounds, RigidObject, RobotContact, TrajectoryProblem
 from stocs_pin.stocs import StocsResult
 from stocs_pin.tasks import EnvironmentPart
