@@ -176,7 +176,9 @@ def run_one(ptask: PaperTask, kind: OracleKind, out_dir: Path | None, verbose: i
         penetration_m=phys["penetration"], complementarity=phys["complementarity"],
         balance_force_N=phys["balance_force"], balance_torque_Nm=phys["balance_torque"],
         friction_cone_N=phys["friction_cone"], dissipation_W=phys["dissipation"],
-        widest_loaded_gap_m=phys["widest_loaded_gap"], loaded_gap_force_N=phys["widest_loaded_gap_force"],
+        # On the exact environment (Coal on mesh parts) when solve() had the parts.
+        widest_loaded_gap_m=phys.get("widest_loaded_gap_exact", phys["widest_loaded_gap"]),
+        loaded_gap_force_N=phys.get("widest_loaded_gap_exact_force", phys["widest_loaded_gap_force"]),
         mesh_penetration_m=phys.get("mesh_penetration"),
         start_error=phys["start_error"], goal_error=phys["goal_error"],
         result=saved, iterations=[vars(it).copy() for it in result.iterations],

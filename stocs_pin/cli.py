@@ -83,8 +83,11 @@ def _print_check(result) -> None:
     extra = ""
     if "mesh_penetration" in v:
         extra = f", mesh penetration {v['mesh_penetration']:.1e} m (cloud {v['penetration']:.1e} m)"
+    exact = ""
+    if "widest_loaded_gap_exact" in v:
+        exact = f"; exact environment {v['widest_loaded_gap_exact']:.1e} m ({v['widest_loaded_gap_exact_force']:.2g} N)"
     print(f"check       {'passed' if not v['failures'] else 'FAILED'}: widest loaded gap "
-          f"{v['widest_loaded_gap']:.1e} m ({v['widest_loaded_gap_force']:.2g} N){extra}")
+          f"{v['widest_loaded_gap']:.1e} m ({v['widest_loaded_gap_force']:.2g} N){exact}{extra}")
     for failure in v["failures"]:
         print(f"  failed    {failure}")
 

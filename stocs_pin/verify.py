@@ -26,7 +26,9 @@ Checks (units in brackets; each has a tolerance in :class:`Tolerances`)
 ``start/goal_error``     ``max(|x - x_ref|_inf, |log3(R_ref^T R)|_inf)`` [m and rad]
 ``reported_points``      result's world points against the rebuilt ones [m]
 ``widest_loaded_gap``    largest ``phi`` at a contact point whose force exceeds 1 % of the
-                         weight [m] (reported; a failure only with a finite tolerance)
+                         weight [m] (reported; a failure only with a finite tolerance); with
+                         the environment parts also on the exact environment (``_exact``:
+                         Coal distances to mesh parts, not the grid)
 ``mesh_penetration``     exact object-mesh penetration into the environment, with Coal (see
                          :func:`mesh_check`) [m]
 =======================  ===================================================================
@@ -69,6 +71,7 @@ __all__ = [
     "Tolerances",
     "check",
     "check_task",
+    "exact_distance",
     "mesh_check",
 ]
 
@@ -310,41 +313,64 @@ def _coal_geometry(part):
     raise ValueError(f"environment part of kind {part.kind!r} ({type(sdf).__name__}) has no Coal geometry")
 
 
-def _sampled_depth(samples_world: np.ndarray, part, bvh) -> float:
-    """Deepest penetration of world ``samples`` into a mesh part: exact distances to the
-    mesh (Coal), signs from the part's SDF away from the surface.
+def _mesh_signed_distance(points: np.ndarray, part, bvh) -> np.ndarray:
+    """Signed distance of world ``points`` (n, 3) to a mesh part: the exact distance to the
+    mesh (Coal) with the sign read from the part's SDF away from the surface.
 
-    Candidates are the samples whose SDF value is below half a grid cell (the grid's
-    interpolation error is below that: the trilinear interpolant of a kink lies within a
-    quarter cell of it). For each, Coal gives the exact distance ``d`` and nearest mesh
-    point ``q``; the point is inside when the SDF is negative at ``q + 1.5 h u``
-    (``u = (p - q) / d``, ``h`` the grid spacing): 1.5 cells from the surface on the
-    point's side, where the grid's sign is reliable (for an exact SDF: at ``p`` itself).
+    Coal gives the distance ``d`` and the nearest mesh point ``q``; the point is inside when
+    the SDF is negative at ``q + 1.5 h u`` (``u = (p - q) / d``, ``h`` the grid spacing):
+    1.5 cells from the surface on the point's side, where the grid's sign is reliable (the
+    trilinear interpolant of a kink lies within a quarter cell of it). For an exact SDF the
+    sign is read at ``p`` itself.
     """
     import coal
 
     sdf = part.sdf
     h = float(getattr(sdf, "resolution", 0.0))
-    phi = sdf.distance(samples_world)
-    candidates = samples_world[phi < 0.5 * h] if h > 0 else samples_world[phi < 0.0]
-    if not len(candidates):
-        return 0.0
     probe = coal.Sphere(1e-12)
     request, identity = coal.DistanceRequest(), coal.Transform3s()
-    distance = np.empty(len(candidates))
-    nearest = np.empty((len(candidates), 3))
-    for i, p in enumerate(candidates):  # Coal's exact point-to-mesh query, ~20 us each
+    distance = np.empty(len(points))
+    nearest = np.empty((len(points), 3))
+    for i, p in enumerate(points):  # Coal's exact point-to-mesh query (C++), ~20 us each
         res = coal.DistanceResult()
         distance[i] = coal.distance(probe, coal.Transform3s(np.eye(3), p), bvh, identity, request, res)
         nearest[i] = res.getNearestPoint2()
     distance = np.maximum(distance, 0.0)
     if h > 0:
-        u = (candidates - nearest) / np.maximum(distance, 1e-300)[:, None]
+        u = (points - nearest) / np.maximum(distance, 1e-300)[:, None]
         inside = sdf.distance(nearest + 1.5 * h * u) < 0.0
     else:
-        inside = sdf.distance(candidates) < 0.0
-    inside &= distance > 0.0
-    return float(distance[inside].max()) if inside.any() else 0.0
+        inside = sdf.distance(points) < 0.0
+    return np.where(inside, -distance, distance)
+
+
+def _sampled_depth(samples_world: np.ndarray, part, bvh) -> float:
+    """Deepest penetration of world ``samples`` into a mesh part
+    (:func:`_mesh_signed_distance` on the samples whose SDF value is below half a grid
+    cell, the grid's interpolation error being below that)."""
+    h = float(getattr(part.sdf, "resolution", 0.0))
+    phi = part.sdf.distance(samples_world)
+    candidates = samples_world[phi < 0.5 * h] if h > 0 else samples_world[phi < 0.0]
+    if not len(candidates):
+        return 0.0
+    return max(0.0, -float(_mesh_signed_distance(candidates, part, bvh).min()))
+
+
+def exact_distance(points: np.ndarray, environment_parts) -> np.ndarray:
+    """Signed distance of world ``points`` to the union of the parts, exact on mesh parts
+    (:func:`_mesh_signed_distance`) and primitives (closed form): ``min`` over the parts
+    (exact outside the union, where gaps are measured)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    out = np.full(len(points), np.inf)
+    if not len(points):
+        return out
+    for part in environment_parts:
+        if part.mesh is not None:
+            phi = _mesh_signed_distance(points, part, _bvh(part.mesh.vertices, part.mesh.faces))
+        else:
+            phi = part.sdf.distance(points)
+        out = np.minimum(out, phi)
+    return out
 
 
 def _collides(obj, T_obj, geom, T_geom) -> bool:
@@ -385,7 +411,7 @@ def mesh_check(mesh, placements, environment_parts, surface_resolution: float = 
       can hide the object behind its surface without any triangle crossing. The depth is
       therefore the deepest of the object's mesh vertices and of its surface sampled at
       ``surface_resolution`` (area-uniform), each with its exact distance to the mesh
-      (Coal) and the sign of :func:`_sampled_depth`. It is a lower bound of the deepest
+      (Coal) and the sign of :func:`_mesh_signed_distance`. It is a lower bound of the deepest
       surface point's depth, short of it by at most the sampling gap times the slope of
       the penetrating feature (an environment edge poking into a face between samples);
       exact for flat faces and for penetrating object vertices.
@@ -470,6 +496,9 @@ class PhysicsCheck:
         reported_points: largest distance between the result's world points and the
             rebuilt ones [m].
         mesh: the Coal mesh-level check, or None when no mesh was given.
+        widest_loaded_gap_exact: the widest loaded gap on the exact environment
+            (:func:`exact_distance`: Coal on mesh parts), or None without the parts;
+            ``widest_loaded_gap_exact_force`` the force there [N].
         tolerances: what each value is compared with.
         where: for each check, where its worst value occurs (step and point).
     """
@@ -493,6 +522,8 @@ class PhysicsCheck:
     reported_points: float
     tolerances: Tolerances
     mesh: MeshCheck | None = None
+    widest_loaded_gap_exact: float | None = None
+    widest_loaded_gap_exact_force: float = 0.0
     where: dict = field(default_factory=dict)
 
     _CHECKED = ("penetration", "balance_force", "balance_torque", "friction_cone", "complementarity",
@@ -507,6 +538,10 @@ class PhysicsCheck:
             value, tol = getattr(self, name), getattr(self.tolerances, name)
             if not value <= tol:  # NaN-safe: nan <= tol is False
                 out.append(Failure(name, value, tol, self.where.get(name, "")))
+        if self.widest_loaded_gap_exact is not None:
+            value, tol = self.widest_loaded_gap_exact, self.tolerances.widest_loaded_gap
+            if not value <= tol:
+                out.append(Failure("widest_loaded_gap_exact", value, tol, self.where.get("widest_loaded_gap_exact", "")))
         if self.mesh is not None:
             tol = self.tolerances.mesh_penetration
             tol = self.tolerances.penetration if tol is None else tol
@@ -529,6 +564,11 @@ class PhysicsCheck:
             mark = "FAIL" if name in failed else "ok"
             at = self.where.get(name, "")
             lines.append(f"  {name:24s} {value:11.3e}  (tol {tol:.3e})  {mark:4s} {at}")
+        if self.widest_loaded_gap_exact is not None:
+            mark = "FAIL" if "widest_loaded_gap_exact" in failed else "ok"
+            lines.append(f"  {'widest_loaded_gap_exact':24s} {self.widest_loaded_gap_exact:11.3e}  (tol "
+                         f"{self.tolerances.widest_loaded_gap:.3e})  {mark:4s} "
+                         f"{self.where.get('widest_loaded_gap_exact', '')}")
         if self.mesh is not None:
             tol = self.tolerances.penetration if self.tolerances.mesh_penetration is None \
                 else self.tolerances.mesh_penetration
@@ -541,6 +581,9 @@ class PhysicsCheck:
         """JSON-ready values, tolerances and failures."""
         out = {name: getattr(self, name) for name in self._CHECKED}
         out["widest_loaded_gap_force"] = self.widest_loaded_gap_force
+        if self.widest_loaded_gap_exact is not None:
+            out["widest_loaded_gap_exact"] = self.widest_loaded_gap_exact
+            out["widest_loaded_gap_exact_force"] = self.widest_loaded_gap_exact_force
         if self.mesh is not None:
             out["mesh_penetration"] = self.mesh.max_penetration
             out["mesh_min_distance"] = self.mesh.min_distance
@@ -604,6 +647,7 @@ def check(problem: TrajectoryProblem, result, cloud: np.ndarray, options=None, *
     loaded = LOADED_FORCE_FRACTION * problem.weight
     flo, fhi = problem.bounds.force
     cos_k = math.cos(math.pi / k)
+    loaded_points = []  # (step, world points, force magnitudes) of the loaded contacts
     for t in range(T):  # a loop over time steps; the points inside are vectorised
         idx = np.asarray(result.contact_indices[t], dtype=np.int64)
         f = np.asarray(result.contact_forces[t], dtype=np.float64).reshape(-1, 3)
@@ -634,6 +678,7 @@ def check(problem: TrajectoryProblem, result, cloud: np.ndarray, options=None, *
             j = _argworst(phi[heavy])
             gap[t] = phi[heavy][j]
             gap_force[t] = float(np.linalg.norm(f[heavy][j]))
+            loaded_points.append((t, p[heavy], np.linalg.norm(f[heavy], axis=1)))
         if problem.sliding and t > 0:
             slip = v_fd[t] + np.cross(w_fd[t], Ry)
             _, s_t = _split(slip, n)
@@ -696,6 +741,15 @@ def check(problem: TrajectoryProblem, result, cloud: np.ndarray, options=None, *
     mesh_result = None
     if mesh is not None and environment_parts:
         mesh_result = mesh_check(mesh, pose_array, environment_parts)
+    gap_exact, gap_exact_force = None, 0.0
+    if environment_parts:
+        gap_exact = -math.inf
+        for t, pts, fmag in loaded_points:  # a few loaded points per step
+            phi_exact = exact_distance(pts, environment_parts)
+            j = _argworst(phi_exact)
+            if not phi_exact[j] <= gap_exact:  # NaN-safe: a NaN replaces the worst
+                gap_exact, gap_exact_force = float(phi_exact[j]), float(fmag[j])
+                where["widest_loaded_gap_exact"] = f"step {t}, force {fmag[j]:.3g} N"
 
     return PhysicsCheck(
         penetration=_worst(depth),
@@ -717,6 +771,8 @@ def check(problem: TrajectoryProblem, result, cloud: np.ndarray, options=None, *
         reported_points=_worst([_worst(per_step["reported"]), robot_reported]),
         tolerances=tol,
         mesh=mesh_result,
+        widest_loaded_gap_exact=gap_exact,
+        widest_loaded_gap_exact_force=gap_exact_force,
         where=where,
     )
 

@@ -367,3 +367,20 @@ def test_velocity_angular_velocity_and_position_bounds_fail_by_their_excess():
     bad = failed(physics)
     assert bad["angular_velocity_bound"].value == pytest.approx(0.1, rel=1e-9)
     assert physics.twist_angular <= 1e-12  # the twists agree with the rotating poses
+
+
+def test_exact_distance_and_the_exact_loaded_gap_on_a_baked_mesh(baked_slab):
+    from stocs_pin.verify import exact_distance
+
+    heights = np.array([-3e-3, -1e-4, 0.0, 2e-4, 7e-3])
+    points = np.stack([np.full(5, 0.01), np.full(5, -0.02), heights], axis=1)
+    np.testing.assert_allclose(exact_distance(points, [baked_slab]), heights, atol=1e-9)
+    # The union with a plane 2 mm higher: the nearer part wins outside.
+    plane = EnvironmentPart("plane", HalfSpace([0, 0, 1], 0.002))
+    np.testing.assert_allclose(exact_distance(points[-1:], [baked_slab, plane]), [0.005], atol=1e-9)
+    # A box held 1 mm above the slab: the loaded gap on the exact mesh is 1 mm.
+    pb = problem(environment=baked_slab.sdf)
+    physics = check(pb, resting(pb, lift=1e-3), CLOUD, environment_parts=[baked_slab])
+    assert physics.widest_loaded_gap_exact == pytest.approx(1e-3, abs=1e-9)
+    assert "widest_loaded_gap_exact" in failed(with_tolerances(physics, widest_loaded_gap=5e-5))
+    assert check(pb, resting(pb), CLOUD).widest_loaded_gap_exact is None  # no parts given
