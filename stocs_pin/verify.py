@@ -317,11 +317,13 @@ def _mesh_signed_distance(points: np.ndarray, part, bvh) -> np.ndarray:
     """Signed distance of world ``points`` (n, 3) to a mesh part: the exact distance to the
     mesh (Coal) with the sign read from the part's SDF away from the surface.
 
-    Coal gives the distance ``d`` and the nearest mesh point ``q``; the point is inside when
-    the SDF is negative at ``q + 1.5 h u`` (``u = (p - q) / d``, ``h`` the grid spacing):
-    1.5 cells from the surface on the point's side, where the grid's sign is reliable (the
-    trilinear interpolant of a kink lies within a quarter cell of it). For an exact SDF the
-    sign is read at ``p`` itself.
+    Coal gives the distance ``d`` and the nearest mesh point ``q``. The sign is the grid's
+    at ``p`` where the grid puts ``p`` at least half a cell ``h`` from the surface (the
+    trilinear interpolant of a kink lies within a quarter cell of it, so the sign holds
+    there); nearer, it is the grid's sign at ``q + 0.75 h u`` (``u = (p - q) / d``): three
+    quarters of a cell from the surface on the point's side, deep enough for the grid's
+    sign to hold and shallow enough to stay inside parts thicker than 0.75 h. For an exact
+    SDF the sign is read at ``p`` itself.
     """
     import coal
 
@@ -336,11 +338,12 @@ def _mesh_signed_distance(points: np.ndarray, part, bvh) -> np.ndarray:
         distance[i] = coal.distance(probe, coal.Transform3s(np.eye(3), p), bvh, identity, request, res)
         nearest[i] = res.getNearestPoint2()
     distance = np.maximum(distance, 0.0)
+    phi = sdf.distance(points)
+    inside = phi < 0.0
     if h > 0:
-        u = (points - nearest) / np.maximum(distance, 1e-300)[:, None]
-        inside = sdf.distance(nearest + 1.5 * h * u) < 0.0
-    else:
-        inside = sdf.distance(points) < 0.0
+        near = np.abs(phi) < 0.5 * h
+        u = (points[near] - nearest[near]) / np.maximum(distance[near], 1e-300)[:, None]
+        inside[near] = sdf.distance(nearest[near] + 0.75 * h * u) < 0.0
     return np.where(inside, -distance, distance)
 
 

@@ -384,3 +384,17 @@ def test_exact_distance_and_the_exact_loaded_gap_on_a_baked_mesh(baked_slab):
     assert physics.widest_loaded_gap_exact == pytest.approx(1e-3, abs=1e-9)
     assert "widest_loaded_gap_exact" in failed(with_tolerances(physics, widest_loaded_gap=5e-5))
     assert check(pb, resting(pb), CLOUD).widest_loaded_gap_exact is None  # no parts given
+
+
+def test_exact_distance_keeps_its_sign_inside_a_thin_baked_board(tmp_path):
+    """A 6 mm board on a 5 mm grid: a point 1 mm under its top is inside (a sign probe
+    1.5 cells deep would come out through the bottom face)."""
+    from stocs_pin.geometry.grid import GridSDF
+    from stocs_pin.verify import exact_distance
+
+    board = shapes.box([0.2, 0.2, 0.006]).transformed(np.eye(3), [0.0, 0.0, -0.003])  # top z = 0
+    part = mesh_part(board, GridSDF.from_mesh(board, 0.005, cache_dir=tmp_path))
+    heights = np.array([-1e-3, -2.5e-3, -4e-3, 5e-4, 3e-3])  # -4 mm is 2 mm above the bottom
+    points = np.stack([np.full(5, 0.013), np.full(5, 0.021), heights], axis=1)
+    expected = np.where(heights < -3e-3, -(heights + 6e-3), heights)  # nearer the bottom face
+    np.testing.assert_allclose(exact_distance(points, [part]), expected, atol=1e-9)
