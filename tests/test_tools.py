@@ -28,3 +28,10 @@ def test_rest_lp_holds_a_flat_box_and_not_one_on_its_edge(load_tool):
     edges = np.array([[0, -side / 2, -side / 2], [0, side / 2, -side / 2]]) @ R.T
     d = abs(edges[np.argmin(edges[:, 2]), 1])
     assert np.isclose(tilted, m * 9.81 * d, rtol=1e-6)
+
+
+def test_verify_plans_prints_cloud_and_mesh_penetration_per_step(load_tool, capsys):
+    tool = load_tool("verify_plans")
+    assert tool.main(["--builtin", "box_push"]) == 0
+    out = capsys.readouterr().out
+    assert "mesh_penetration" in out and "cloud penetration (mm)" in out and "=> PASS" in out
