@@ -94,9 +94,14 @@ class Tolerances:
     """Largest accepted value of each check (see the module docstring for the units).
 
     Build them with :meth:`from_options` from the options the solver used: every default
-    is derived from one solver setting, never written twice. ``loaded_gap`` and
-    ``mesh_penetration`` can be set by hand (``loaded_gap`` is ``inf``, report only, unless
-    given).
+    is derived from one solver setting, never written twice. ``widest_loaded_gap`` is
+    ``inf`` (report only) unless given, e.g. ``Tolerances.from_options(problem, options,
+    widest_loaded_gap=5e-5)`` for "no force above 1 % of the weight across a gap wider than
+    0.05 mm"; ``mesh_penetration`` defaults to ``penetration``.
+
+    The complementarity and dissipation tolerances read ``ScholtesOptions.eps_min`` in the
+    raw units the relaxation ``a b <= eps`` uses today (N m for distance pairs, N m/s for
+    sliding pairs); a scaled homotopy must update :meth:`from_options` with it.
     """
 
     penetration: float
