@@ -31,6 +31,7 @@ import json
 import logging
 import os
 import time
+import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -42,11 +43,15 @@ from .fileio import atomic_write
 from .mpcc import InnerMPCC, Iterate
 from .oracle import ClosestPoints, OracleOptions, select, support_points
 from .problem import TrajectoryProblem
-from .sqp import SQPOptions, SQPSolver, Status, residuals
+from .provenance import Provenance
+from .sqp import IterationLog, SQPOptions, SQPSolver, Status, residuals
 
 log = logging.getLogger(__name__)
 
-RESULT_FORMAT = "stocs_pin.result/1"
+RESULT_FORMAT = "stocs_pin.result/2"
+#: Formats :meth:`StocsResult.load` reads. /1 lacks the per-QP logs and the provenance
+#: (they load empty / None).
+READABLE_RESULT_FORMATS = ("stocs_pin.result/1", RESULT_FORMAT)
 
 
 @dataclass(frozen=True)
@@ -114,6 +119,8 @@ class OuterIterationLog:
     complementarity: float
     balance: float
     time: float
+    qps: list[IterationLog] = field(default_factory=list)
+    """The inner SQP's iterations, one per QP (residuals before each step), format /2 on."""
 
 
 @dataclass
@@ -143,6 +150,8 @@ class StocsResult:
     balance_force: float
     balance_torque: float
     time: float
+    provenance: Provenance | None = None
+    """Task, options, version and commit of the solve (:func:`solve_task` sets it)."""
 
     @property
     def poses(self) -> list[pin.SE3]:
@@ -175,6 +184,7 @@ class StocsResult:
             "balance_torque": self.balance_torque,
             "time": self.time,
             "iterations": [asdict(it) for it in self.iterations],
+            "provenance": self.provenance.as_dict() if self.provenance is not None else None,
         }
 
     # ------------------------------------------------------------------ I/O
@@ -206,6 +216,11 @@ class StocsResult:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> StocsResult:
+        """Read a result written by :meth:`save` (formats :data:`READABLE_RESULT_FORMATS`).
+
+        Raises FileNotFoundError when a file is missing and ValueError naming the file and
+        key when one is corrupt, truncated or incomplete.
+        """
         base = Path(path)
         if base.suffix in (".npz", ".json"):
             base = base.with_suffix("")
@@ -215,18 +230,40 @@ class StocsResult:
                 raise FileNotFoundError(f"result file {p} does not exist")
         try:
             summary = json.loads(json_path.read_text())
-        except json.JSONDecodeError as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ValueError(f"{json_path}: not valid JSON ({exc})") from exc
-        if summary.get("format") != RESULT_FORMAT:
-            raise ValueError(f"{json_path}: key 'format' must be {RESULT_FORMAT!r}, got {summary.get('format')!r}")
-        with np.load(npz_path, allow_pickle=False) as data:
-            d = {k: data[k] for k in data.files}
+        if not isinstance(summary, dict):
+            raise ValueError(f"{json_path}: must hold a JSON object, got {type(summary).__name__}")
+        fmt = summary.get("format")
+        if fmt not in READABLE_RESULT_FORMATS:
+            raise ValueError(f"{json_path}: key 'format' must be one of {list(READABLE_RESULT_FORMATS)}, "
+                             f"got {fmt!r}")
+        try:
+            with np.load(npz_path, allow_pickle=False) as data:
+                d = {k: data[k] for k in data.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            raise ValueError(f"{npz_path}: not a readable result archive ({type(exc).__name__}: {exc})") from exc
+        try:
+            return cls._from_parts(summary, d, json_path)
+        except KeyError as exc:
+            raise ValueError(f"{json_path} / {npz_path.name}: incomplete result, key {exc} is missing") from exc
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{json_path} / {npz_path.name}: inconsistent result ({exc})") from exc
+
+    @classmethod
+    def _from_parts(cls, summary: dict, d: dict, json_path: Path) -> StocsResult:
         hist_flat = _unpack("index_history", d)
         hist, pos = [], 0
         for n in d["index_history_steps"]:
             hist.append(hist_flat[pos : pos + n])
             pos += n
-        return cls(
+        iterations = []
+        for it in summary["iterations"]:
+            it = dict(it)
+            it["qps"] = [IterationLog(**q) for q in it.get("qps", [])]
+            iterations.append(OuterIterationLog(**it))
+        prov = summary.get("provenance")
+        result = cls(
             success=bool(summary["success"]),
             status=summary["status"],
             message=summary["message"],
@@ -238,13 +275,21 @@ class StocsResult:
             contact_points=_unpack("contact_points", d),
             contact_forces=_unpack("contact_forces", d),
             index_history=hist,
-            iterations=[OuterIterationLog(**it) for it in summary["iterations"]],
+            iterations=iterations,
             penetration=summary["penetration"],
             complementarity=summary["complementarity"],
             balance_force=summary["balance_force"],
             balance_torque=summary["balance_torque"],
             time=summary["time"],
+            provenance=Provenance.from_dict(prov, str(json_path)) if prov is not None else None,
         )
+        n = len(result.pose_array)
+        if result.pose_array.ndim != 2 or result.pose_array.shape[1] != 7 or n != summary["n_steps"]:
+            raise ValueError(f"pose_array has shape {result.pose_array.shape}, expected ({summary['n_steps']}, 7)")
+        for name in ("contact_indices", "contact_points", "contact_forces"):
+            if len(getattr(result, name)) != n:
+                raise ValueError(f"{name} has {len(getattr(result, name))} steps, expected {n}")
+        return result
 
 
 def _pack(name: str, items: list[np.ndarray], width: int | None = None) -> dict:
@@ -279,6 +324,7 @@ def solve(
     problem: TrajectoryProblem,
     cloud: np.ndarray,
     options: StocsOptions | None = None,
+    progress: Callable[[OuterIterationLog, int], None] | None = None,
 ) -> StocsResult:
     """Plan a trajectory with STOCS.
 
@@ -286,6 +332,8 @@ def solve(
         problem: the trajectory problem (environment, object, robot contact, start/goal).
         cloud: the object's surface point cloud, (n, 3) in the object frame.
         options: settings (default :class:`StocsOptions`).
+        progress: called after each outer iteration with its log and the iteration cap
+            (e.g. :func:`stocs_pin.progress.solve_progress`, a progress bar).
     """
     opts = options or StocsOptions()
     cloud = np.ascontiguousarray(cloud, dtype=np.float64)
@@ -348,6 +396,9 @@ def solve(
             penetration, r.complementarity, max(r.balance_force, r.balance_torque),
             time.perf_counter() - t_iter,
         ))
+        logs[-1].qps = list(sqp_res.log)
+        if progress is not None:
+            progress(logs[-1], opts.max_outer_iterations)
         if opts.verbose:
             e = logs[-1]
             log.info("%5d %8.2f %5d %10.2e %10.2e %10.2e %7.2fs", k, e.index_points, e.sqp_iterations,
@@ -365,6 +416,16 @@ def solve(
                 break
     return _result(problem, mpcc, it, index_sets, history, logs, closest, success, status, message,
                    time.perf_counter() - t_start, cloud)
+
+
+def solve_task(task, options: StocsOptions | None = None,
+               progress: Callable[[OuterIterationLog, int], None] | None = None) -> StocsResult:
+    """:func:`solve` a loaded :class:`~stocs_pin.tasks.Task` (default options: the task's
+    oracle parameters with TAMVO+SD+TS) and record its :class:`~stocs_pin.provenance.Provenance`."""
+    opts = options or stocs_options_for(task)
+    result = solve(task.problem, task.points, opts, progress=progress)
+    result.provenance = Provenance.of(task, opts)
+    return result
 
 
 def sinking_test(closest: ClosestPoints, mpcc: InnerMPCC, limit: float, start_depth: float,
