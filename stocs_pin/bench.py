@@ -256,14 +256,17 @@ def _iterations_from_log(path: Path) -> list[dict]:
     return out
 
 
-def _run_jobs(jobs, n_workers: int, time_limit: float | None, report) -> None:
-    """Run ``jobs`` and ``report`` each row as it arrives.
+def _run_jobs(jobs, n_workers: int, time_limit: float | None, report, started=None) -> None:
+    """Run ``jobs`` and ``report`` each row as it arrives; ``started(job)`` (optional) is
+    called when a job starts where that is known (not in a pool).
 
     Without a time limit: in this process (one worker) or a fork pool. With one, every job
     runs in its own forked process, killed (that process only) when it exceeds the limit.
     """
+    started = started or (lambda job: None)
     if time_limit is None and n_workers == 1:
         for job in jobs:
+            started(job)
             report(_worker(job))
         return
     ctx = multiprocessing.get_context("fork")
@@ -281,6 +284,7 @@ def _run_jobs(jobs, n_workers: int, time_limit: float | None, report) -> None:
             receiver, sender = ctx.Pipe(duplex=False)
             proc = ctx.Process(target=_child, args=(job, sender), daemon=True)
             proc.start()
+            started(job)
             sender.close()
             running[receiver] = (proc, job, time.monotonic())
         for receiver in wait(list(running), timeout=0.5):
@@ -647,10 +651,14 @@ def bench_main(argv=None) -> int:
         return int(exc.code or 0)
     _setup_logging(args.verbose, args.quiet)
 
+    from .progress import bar, write
+
+    ticks = None  # the run's progress bar (a no-op off a terminal)
+
     def say(*lines):
         if not args.quiet:
             for line in lines:
-                print(line, flush=True)
+                write(line, ticks)
 
     try:
         if args.jobs < 1:
@@ -708,6 +716,7 @@ def bench_main(argv=None) -> int:
         runs.append(row)
         with journal.open("a") as f:  # one JSON line per finished run (for --resume)
             f.write(json.dumps({k: v for k, v in row.items() if k != "traceback"}) + "\n")
+        ticks.update(1)
         ok = "ok  " if row["success"] else "FAIL"
         say(f"[{len(runs):3d}/{n_total}] {row['task']:15s} {row['oracle']:12s} {ok} "
             f"outer {row.get('outer_iterations', 0):2d}  idx/step "
@@ -726,9 +735,15 @@ def bench_main(argv=None) -> int:
     t_run = time.perf_counter()
     _TASKS.clear()
     _TASKS.update(ptasks)
+    ticks = bar(len(jobs), "bench", "run", delay=0.0)
+
+    def started(job):
+        ticks.set_description_str(f"bench: running {job[0]} {job[1]}")
+
     try:
-        _run_jobs(jobs, args.jobs, args.time_limit, report)
+        _run_jobs(jobs, args.jobs, args.time_limit, report, started)
     finally:
+        ticks.close()
         _TASKS.clear()
     wall = time.perf_counter() - t_run
     order = {(n, k.value): i for i, (n, k) in enumerate((n, k) for n in ptasks for k in kinds)}

@@ -48,13 +48,15 @@ def _load_task(spec: str):
 
 def _solve(args) -> int:
     from .oracle import OracleKind
-    from .stocs import solve, stocs_options_for
+    from .progress import SolveProgress
+    from .stocs import solve_task, stocs_options_for
 
     task = _load_task(args.task)
     options = stocs_options_for(task, OracleKind.parse(args.oracle), verbose=not args.quiet)
     if not args.quiet:
         print(f"{task.name}: {task.n_points} points, T = {task.problem.n_steps}, oracle {args.oracle}")
-    result = solve(task.problem, task.points, options)
+    with SolveProgress(task.name, enabled=None if not args.quiet else False) as progress:
+        result = solve_task(task, options, progress=progress)
     _print_summary(result)
     if args.out is not None:
         npz, js = result.save(Path(args.out) / task.name)
@@ -71,11 +73,72 @@ def _print_summary(result) -> None:
           f"{result.complementarity:.1e}, balance {result.balance_force:.1e} N / {result.balance_torque:.1e} N m")
 
 
+def _result_task(args, result):
+    """The task of a saved result: ``--task``, else its provenance's source file or
+    built-in name; a changed task (other content digest) is an error."""
+    from .provenance import task_digest
+    from .tasks import builtin_tasks
+
+    prov = result.provenance
+    if args.task is not None:
+        task = _load_task(args.task)
+    elif prov is None:
+        raise ValueError(f"{args.result}: a stocs_pin.result/1 file names no task: pass --task TASK")
+    elif prov.task_source and Path(prov.task_source).is_file():
+        task = _load_task(prov.task_source)
+    elif prov.task_name in builtin_tasks():
+        task = _load_task(prov.task_name)
+    else:
+        raise ValueError(f"{args.result}: its task {prov.task_name!r} ({prov.task_source}) is not found: "
+                         f"pass --task TASK")
+    if prov is not None and task_digest(task) != prov.task_digest:
+        raise ValueError(f"{args.result}: task {task.name!r} ({task.source}) differs from the one solved "
+                         f"(content digest {task_digest(task)[:12]} != {prov.task_digest[:12]})")
+    if task.problem.n_steps != len(result.pose_array):
+        raise ValueError(f"{args.result}: {len(result.pose_array)} steps but task {task.name!r} has "
+                         f"{task.problem.n_steps}")
+    return task
+
+
+def _show_outputs(args, result) -> None:
+    from .viz import scene_for_result
+
+    task = _result_task(args, result)
+    if args.plots is not None:
+        from .viz.plots import write_plots
+
+        for path in write_plots(result, task, args.plots):
+            print(f"plot        {path}")
+    if args.html is not None or args.open:
+        scene = scene_for_result(task, result, index_iteration=args.index_points, live=args.open)
+        if args.html is not None:
+            print(f"html        {scene.save_html(args.html)} (offline; append #t=SECONDS to pause at a time)")
+        if args.open:
+            scene.publish()
+            print(f"meshcat     {scene.url()} (serving; Ctrl-C to stop)")
+            import webbrowser
+
+            webbrowser.open(scene.url(), new=2)
+            try:
+                while True:
+                    time.sleep(1.0)
+            except KeyboardInterrupt:
+                pass
+
+
 def _show(args) -> int:
     from .stocs import StocsResult
 
     result = StocsResult.load(args.result)
     _print_summary(result)
+    prov = result.provenance
+    if prov is not None:
+        print(f"provenance  task {prov.task_name} (digest {prov.task_digest[:12]}), stocs_pin "
+              f"{prov.package_version}, commit {prov.git_commit or 'unknown'}, {prov.created}")
+    if args.html is not None or args.open or args.plots is not None:
+        _show_outputs(args, result)
+        if not args.table:
+            return 0
     print("step  position (m)                   quaternion xyzw                      contacts  robot |F| (N)")
     for t, row in enumerate(result.pose_array):
         n_active = len(result.active_contacts()[t][0])
@@ -101,6 +164,17 @@ def build_parser() -> argparse.ArgumentParser:
     sol.set_defaults(func=_solve)
     show = sub.add_parser("show", help="summarise a saved result")
     show.add_argument("result", type=Path, help="result file (.npz or .json, or their common stem)")
+    show.add_argument("--html", type=Path, default=None,
+                      help="write the meshcat animation as one self-contained offline HTML file")
+    show.add_argument("--open", action="store_true", help="serve the animation live (meshcat server) "
+                      "and open a browser")
+    show.add_argument("--plots", type=Path, default=None, help="write PNG plots into this folder "
+                      "(needs matplotlib: the plots extra)")
+    show.add_argument("--task", default=None, help="the task (file or built-in name) when the result "
+                      "does not name one (format /1) or it moved")
+    show.add_argument("--index-points", type=int, default=None, metavar="K",
+                      help="also draw the index points of outer iteration K (1-based)")
+    show.add_argument("--table", action="store_true", help="print the per-step table with --html/--plots")
     show.set_defaults(func=_show)
     sub.add_parser("bench", help="reproduce the paper's Table I / II (stocs-pin bench --help)", add_help=False)
     geo = sub.add_parser("geometry", help="load a mesh, sample its surface, print mass properties")

@@ -117,8 +117,18 @@ __all__ = [
     "rest_placement",
 ]
 
-#: The project's model folder (meshes and task files), next to the package.
-MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
+def _models_dir() -> Path:
+    """``stocs_pin/models`` in an installed wheel (package data), else the repository's
+    top-level ``models/`` beside the package (a source tree or an editable install)."""
+    here = Path(__file__).resolve().parent
+    for candidate in (here / "models", here.parent / "models"):
+        if (candidate / "tasks").is_dir():
+            return candidate
+    return here.parent / "models"
+
+
+#: The project's model folder (meshes and task files): see :func:`_models_dir`.
+MODELS_DIR = _models_dir()
 #: Folder of the built-in task files.
 TASKS_DIR = MODELS_DIR / "tasks"
 

@@ -701,7 +701,7 @@ def _bake(world, faces, origin, shape, h, band, sweeps, source):
             stacklevel=3,
         )
     d2 = _unsigned_distance_squared(
-        world[faces], _edge_neighbours(faces), origin, shape, h, band, sweeps
+        world[faces], _edge_neighbours(faces), origin, shape, h, band, sweeps, label=source
     )
     d = np.sqrt(d2).reshape(shape)
     votes = _winding_votes(world, faces, origin, shape, h)
@@ -806,7 +806,7 @@ def _edge_neighbours(faces: np.ndarray) -> np.ndarray:
 
 
 def _unsigned_distance_squared(
-    tri, adjacent, origin, shape, h, band, sweeps, k_near=8, chunk=131_072
+    tri, adjacent, origin, shape, h, band, sweeps, k_near=8, chunk=131_072, label=""
 ):
     """Squared distance to the surface at every node: exact within ``band``, propagated
     beyond it (see the module docstring)."""
@@ -836,7 +836,11 @@ def _unsigned_distance_squared(
     # Neighbours that certify a node at distance <= band on a flat surface (pieces cover
     # >= ~radius^2 each): the k nearest centres must reach beyond u + radius.
     k1 = int(min(tree.n, _K_RETRY))
+    from ..progress import bar
+
+    ticks = bar(len(near), f"baking grid SDF {Path(str(label)).name}".rstrip(), "node")
     for s in range(0, len(near), chunk):
+        ticks.update(min(chunk, len(near) - s))
         nodes = near[s : s + chunk]
         P = _node_points(nodes, origin, h, shape)
         u2, arg, lower = _candidates_pass(tree, owners, tris, P, k0, radius)
@@ -856,6 +860,7 @@ def _unsigned_distance_squared(
             ok[redo] = True
         best2[nodes], best_tri[nodes] = u2, arg
         exact[nodes] = ok & (u2 <= band * band)
+    ticks.close()
 
     # 2. Beyond the band: start from the triangle of the nearest exact band node (Euclidean
     #    distance transform), then sweep: each node tries its 6 neighbours' triangles.
