@@ -213,6 +213,7 @@ class Scene:
         # fps to three.js, which divides the key times by it).
         self.animation = meshcat.animation.Animation(default_framerate=1.0 / self.seconds_per_step)
         self._published = False
+        self.camera_target, self.camera_offset = np.zeros(3), np.array([3.0, 0.0, 1.0])  # meshcat's default
         # Everything is drawn under one root node, shifted by set_camera so that the
         # camera's orbit centre (the world origin, in this meshcat viewer) is the plan's.
         self.root = self.vis["stocs_pin"]
@@ -399,6 +400,7 @@ class Scene:
         ``-target`` instead (world coordinates of the plan are unchanged under the
         ``stocs_pin`` node)."""
         target, offset = np.asarray(target, float), np.asarray(offset, float)
+        self.camera_target, self.camera_offset = target, offset
         self.root.set_transform(pin.SE3(np.eye(3), -target).homogeneous)
         # The camera's own node is y-up (three.js): world (x, y, z) -> (x, z, -y).
         self.vis["/Cameras/default/rotated/<object>"].set_property(
