@@ -35,7 +35,7 @@ def on_terminal(stream=None) -> bool:
 def bar(total: int | None = None, desc: str = "", unit: str = "it", *, enabled: bool | None = None,
         delay: float = DELAY, leave: bool = False):
     """A tqdm bar on stderr, disabled (a no-op with the same methods) off a terminal."""
-    from tqdm.auto import tqdm
+    from tqdm import tqdm  # the plain one: off a terminal (a notebook) no bar is drawn anyway
 
     show = on_terminal() if enabled is None else bool(enabled)
     return tqdm(total=total, desc=desc, unit=unit, disable=not show, delay=delay, leave=leave,

@@ -95,6 +95,9 @@ def plot_index_points(result, title: str | None = None):
         counts = [len(s) for s in sets]
         ax.plot(np.arange(len(counts)), counts, "o-", ms=3, label=f"iteration {k}",
                 color=_colormap(k, n_iter))
+    from matplotlib.ticker import MaxNLocator
+
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("time step")
     ax.set_ylabel("index points")
     ax.set_title(title or f"index points per step ({n_iter} outer iterations)")
