@@ -175,7 +175,8 @@ def run_one(ptask: PaperTask, kind: OracleKind, out_dir: Path | None, verbose: i
         penetration_m=phys.penetration, complementarity=phys.complementarity,
         balance_force_N=phys.balance_force, balance_torque_Nm=phys.balance_torque,
         friction_cone_N=phys.friction_cone, start_error=phys.start_error, goal_error=phys.goal_error,
-        result=saved, iterations=[vars(it).copy() for it in result.iterations],
+        result=saved,
+        iterations=[{k: v for k, v in vars(it).items() if k != "qps"} for it in result.iterations],  # no QP logs
     )
     return row
 
