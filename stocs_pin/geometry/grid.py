@@ -704,7 +704,7 @@ def _bake(world, faces, origin, shape, h, band, sweeps, source):
         world[faces], _edge_neighbours(faces), origin, shape, h, band, sweeps, label=source
     )
     d = np.sqrt(d2).reshape(shape)
-    votes = _winding_votes(world, faces, origin, shape, h)
+    votes = _winding_votes(world, faces, origin, shape, h, label=source)
     inside = votes > 3.0  # mean of the 6 winding numbers > 1/2 (all 6 agree when closed)
     return np.where(inside, -d, d), watertight, n_caps, flipped
 
@@ -861,12 +861,16 @@ def _unsigned_distance_squared(
         best2[nodes], best_tri[nodes] = u2, arg
         exact[nodes] = ok & (u2 <= band * band)
     ticks.close()
+    # Propagation: the first pass from the nearest band node, then the sweeps.
+    ticks = bar(sweeps + 1, f"baking grid SDF {Path(str(label)).name}: beyond the band", "pass")
 
     # 2. Beyond the band: start from the triangle of the nearest exact band node (Euclidean
     #    distance transform), then sweep: each node tries its 6 neighbours' triangles.
     if exact.all():
+        ticks.close()
         return best2
     if not exact.any():
+        ticks.close()
         raise ValueError("GridSDF: no grid node lies within the exact band; grid too coarse?")
     index = ndimage.distance_transform_edt(
         ~exact.reshape(shape), return_distances=False, return_indices=True
@@ -876,7 +880,8 @@ def _unsigned_distance_squared(
     far = np.flatnonzero(~exact)
     _try_triangles(far, best_tri[source_node[far]], best2, best_tri, tris, origin, h, shape, chunk)
     strides = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.int64)
-    for _ in range(sweeps):
+    for sweep in range(sweeps):
+        ticks.update(1)
         # Descend over the mesh: the faces across the edges of the current best face.
         for k in range(3):
             _try_triangles(
@@ -898,6 +903,8 @@ def _unsigned_distance_squared(
                     shape,
                     chunk,
                 )
+    ticks.update(1)
+    ticks.close()
     return best2
 
 
@@ -1002,15 +1009,21 @@ def _edge_sign(du, dv, e):
     return np.where(e != 0.0, np.sign(e), tie)
 
 
-def _winding_votes(world, faces, origin, shape, h):
+def _winding_votes(world, faces, origin, shape, h, label=""):
     """Sum (nx, ny, nz) of the 6 axis-ray winding numbers at every node (6 = inside a
     closed mesh, 0 = outside)."""
+    from ..progress import bar
+
     votes = np.zeros(shape, dtype=np.float64)
+    ticks = bar(3, f"baking grid SDF {Path(str(label)).name}: inside/outside", "axis")
     for axis in range(3):
+        ticks.update(1 if axis else 0)
         below, above = _axis_winding(
             world, faces, origin, shape, h, axis, (axis + 1) % 3, (axis + 2) % 3
         )
         votes += below + above
+    ticks.update(1)
+    ticks.close()
     return votes
 
 
