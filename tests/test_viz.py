@@ -242,3 +242,31 @@ def test_progress_bars_only_on_a_terminal(monkeypatch):
     assert progress.bar(10).disable
     monkeypatch.setenv("STOCS_PIN_PROGRESS", "1")
     assert progress.on_terminal(io.StringIO())
+
+
+def test_task_without_environment_parts_draws_its_primitives(box_push):
+    import dataclasses
+
+    task, result = box_push
+    bare = dataclasses.replace(task, environment_parts=())
+    scene = scene_for_result(bare, result)
+    geometry = umsgpack.unpackb(_node(scene, "environment", "part_0").object)["object"]["geometries"][0]
+    assert geometry["type"] == "BoxGeometry"  # the half-space slab
+
+
+def test_live_scene_reaches_the_meshcat_server(box_push):
+    """`show --open`: the same commands go to a real meshcat server, which serves them."""
+    task, result = box_push
+    scene = scene_for_result(task, result, live=True)
+    try:
+        scene.publish()
+        assert scene.url().startswith("http://127.0.0.1:")
+        served = scene.window.live.get_scene()  # the server's own static page of its scene tree
+        recorded = scene.html()
+        n_served = served.count("data:application/octet-binary;base64,")
+        n_recorded = len(re.findall(r'^"([A-Za-z0-9+/=]+)",?$', recorded, flags=re.M))
+        assert n_served == n_recorded > 20
+    finally:
+        proc = scene.window.live.server_proc
+        proc.kill()
+        proc.wait(10)

@@ -499,6 +499,23 @@ def _rotation_z_to(n: np.ndarray) -> np.ndarray:
     return pin.Quaternion.FromTwoVectors(np.array([0.0, 0.0, 1.0]), n).matrix()
 
 
+def _parts_of(sdf) -> list:
+    """Drawable parts of an environment SDF of a task built without ``environment_parts``
+    (primitives and unions of them; a grid without its mesh cannot be drawn)."""
+    from ..geometry.sdf import Union
+    from ..tasks import EnvironmentPart
+
+    if isinstance(sdf, Union):
+        return [p for part in sdf.parts for p in _parts_of(part)]
+    if type(sdf).__name__ == "GridSDF":
+        import warnings
+
+        warnings.warn("a grid SDF environment without its mesh is not drawn (give the task its "
+                      "environment_parts)", stacklevel=3)
+        return []
+    return [EnvironmentPart(type(sdf).__name__.lower(), sdf)]
+
+
 def scene_for_result(task, result, *, index_iteration: int | None = None, seconds_per_step: float | None = None,
                      live: bool = False, visualizer=None, style: SceneStyle | None = None,
                      force_threshold: float = 1e-6) -> Scene:
@@ -513,7 +530,8 @@ def scene_for_result(task, result, *, index_iteration: int | None = None, second
     scene = Scene(n_steps, seconds_per_step or task.problem.dt, live=live, visualizer=visualizer)
     poses = result.poses
     positions = np.array([p.translation for p in poses])
-    scene.add_environment(task.environment_parts, around=positions, style=style)
+    scene.add_environment(task.environment_parts or _parts_of(task.problem.environment), around=positions,
+                          style=style)
     scene.add_object(poses, mesh=task.mesh, points=None if task.mesh is not None else task.points, style=style)
     active = result.active_contacts(force_threshold)
     env_points = [a[0] for a in active]
