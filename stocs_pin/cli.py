@@ -114,12 +114,16 @@ def _show_outputs(args, result) -> None:
         if args.html is not None:
             print(f"html        {scene.save_html(args.html)} (offline; append #t=SECONDS to pause at a time)")
         if args.open:
-            scene.publish()
-            print(f"meshcat     {scene.url()} (serving; Ctrl-C to stop)")
             import webbrowser
 
+            scene.publish()
+            print(f"meshcat     {scene.url()} (serving; Ctrl-C to stop)", flush=True)
             webbrowser.open(scene.url(), new=2)
             try:
+                # The server replays its animation before the objects to a new browser:
+                # send it again once one is connected, so it binds to the finished scene.
+                scene.vis.wait()
+                scene.publish()
                 while True:
                     time.sleep(1.0)
             except KeyboardInterrupt:

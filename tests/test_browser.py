@@ -40,6 +40,12 @@ def _blueness(img: np.ndarray) -> np.ndarray:
     return (b - r > 45) & (b - g > 20)
 
 
+def _redness(img: np.ndarray) -> np.ndarray:
+    """Pixels of the robot's force lines (pure red, not seen through the blue object)."""
+    r, g, b = (img[..., k].astype(int) for k in range(3))
+    return (r > 150) & (g < 90) & (b < 90)
+
+
 def test_exported_plan_renders_and_moves(chromium, tmp_path):
     from PIL import Image
 
@@ -72,6 +78,12 @@ def test_exported_plan_renders_and_moves(chromium, tmp_path):
         assert _blueness(images[other][window]).mean() < 0.2, f"step {other}: object still at step {t}'s place"
         diff = np.abs(img[window].astype(float) - images[other][window].astype(float)).mean()
         assert diff > 20, f"frames differ by only {diff:.1f} levels where the object moved"
+    # The robot's force lines (red) are drawn to scale: the plan's robot force at the last
+    # step is several times that at the first, and so is the length of red line in view.
+    force = np.linalg.norm(result.robot_forces.sum(axis=1), axis=1)
+    assert force[last] > 3 * force[first]
+    red = {t: int(_redness(img).sum()) for t, img in images.items()}
+    assert red[last] > 15 and red[first] < red[last] / 2, red
     # Nothing else moved: the sky band (top rows, left of meshcat's controls) is identical.
     sky = (slice(30, 120), slice(0, 400))
     assert np.abs(images[first][sky].astype(float) - images[last][sky].astype(float)).max() <= 2

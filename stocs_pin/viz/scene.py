@@ -233,7 +233,11 @@ class Scene:
         return self.animation.at_frame(self.root, t)
 
     def _visible_only_at(self, path: str, t: int) -> None:
-        """Animate ``visible`` so that ``path`` shows during step t only (discrete keys)."""
+        """Animate ``visible`` so that ``path`` shows during step t only (discrete keys).
+
+        No static ``visible`` is set besides: three.js skips writing a property whose value
+        equals the one it last wrote, so a second writer would leave stale visibility (a
+        meshcat server replays its animation before the objects to a new browser)."""
         if t > 0:
             self._frame(0)[path].set_property("visible", "boolean", False)
         self._frame(t)[path].set_property("visible", "boolean", True)
@@ -350,8 +354,6 @@ class Scene:
                 node["forces"].set_object(g.LineSegments(
                     g.PointsGeometry(ends.T.astype(np.float32)), g.LineBasicMaterial(color=color, linewidth=2)))
             self._visible_only_at(path, t)
-            if t > 0:
-                node.set_property("visible", False)
 
     def add_index_points(self, cloud: np.ndarray, index_sets: Sequence[np.ndarray],
                          style: SceneStyle | None = None) -> None:
@@ -367,8 +369,6 @@ class Scene:
                 self.root[path].set_object(g.Points(_colored_points(pts, INDEX_POINT_COLOR),
                                                     g.PointsMaterial(size=0.7 * style.point_size)))
             self._visible_only_at(path, t)
-            if t > 0:
-                self.root[path].set_property("visible", False)
 
     def add_robot(self, model: pin.Model, visual_model: pin.GeometryModel, q: np.ndarray,
                   name: str = "robot") -> None:
