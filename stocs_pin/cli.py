@@ -119,6 +119,12 @@ def _show_outputs(args, result) -> None:
             scene.publish()
             print(f"meshcat     {scene.url()} (serving; Ctrl-C to stop)", flush=True)
             webbrowser.open(scene.url(), new=2)
+            import signal
+
+            def stop(signum, frame):
+                raise KeyboardInterrupt
+
+            previous = signal.signal(signal.SIGTERM, stop)
             try:
                 # The server replays its animation before the objects to a new browser:
                 # send it again once one is connected, so it binds to the finished scene.
@@ -128,6 +134,9 @@ def _show_outputs(args, result) -> None:
                     time.sleep(1.0)
             except KeyboardInterrupt:
                 pass
+            finally:
+                signal.signal(signal.SIGTERM, previous)
+                scene.close()
 
 
 def _show(args) -> int:

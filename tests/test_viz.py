@@ -267,6 +267,5 @@ def test_live_scene_reaches_the_meshcat_server(box_push):
         n_recorded = len(re.findall(r'^"([A-Za-z0-9+/=]+)",?$', recorded, flags=re.M))
         assert n_served == n_recorded > 20
     finally:
-        proc = scene.window.live.server_proc
-        proc.kill()
-        proc.wait(10)
+        scene.close()
+    assert scene.window.live.server_proc.poll() is not None

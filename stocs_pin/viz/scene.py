@@ -127,6 +127,12 @@ class _RecordingWindow:
             raise RuntimeError("an offline scene cannot be opened: use Scene(live=True) or save_html()")
         return self.live.open()
 
+    def wait(self):
+        """Block until a browser is connected to the live server."""
+        if self.live is None:
+            raise RuntimeError("an offline scene has no server to wait on")
+        return self.live.wait()
+
     @property
     def web_url(self) -> str | None:
         return None if self.live is None else self.live.web_url
@@ -415,6 +421,13 @@ class Scene:
     def url(self) -> str | None:
         """The live server's URL (``live=True``), else None."""
         return self.window.web_url
+
+    def close(self) -> None:
+        """Stop the live meshcat server this scene started (nothing for an offline scene)."""
+        proc = getattr(self.window.live, "server_proc", None)
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
 
     def html(self) -> str:
         """ONE self-contained HTML page: meshcat's viewer JavaScript inlined and the scene
