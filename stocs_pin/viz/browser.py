@@ -1,9 +1,11 @@
 """Screenshots of an offline scene page in headless Chromium (tests, documentation images).
 
 Chromium is not a Python package: on Debian ``apt-get install -y chromium``. WebGL runs on
-the CPU through SwiftShader (``--use-gl=swiftshader --enable-unsafe-swiftshader``, needed
-with ``--disable-gpu``); all network access is refused (``--host-resolver-rules``), so a
-page that renders proves itself self-contained. The animation time is set by the page's
+the CPU through SwiftShader: ``--enable-unsafe-swiftshader`` opts in to it (measured with
+Chromium 156 here: without it WebGL still falls back to SwiftShader but logs "WebGL has
+been deprecated", that automatic fallback being on its way out; ``--use-gl=swiftshader``
+alone renders a blank canvas). All network access is refused (``--host-resolver-rules``),
+so a page that renders proves itself self-contained. The animation time is set by the page's
 ``#t=SECONDS`` fragment (see :mod:`stocs_pin.viz.scene`).
 """
 
@@ -22,7 +24,7 @@ __all__ = ["CameraView", "find_chromium", "screenshot"]
 CHROMIUM_FLAGS = (
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
     "--disable-background-networking", "--disable-component-update", "--disable-sync",
-    "--use-gl=swiftshader", "--enable-unsafe-swiftshader", "--hide-scrollbars",
+    "--enable-unsafe-swiftshader", "--hide-scrollbars",
     "--host-resolver-rules=MAP * ~NOTFOUND",
 )
 
