@@ -359,6 +359,8 @@ class InnerMPCC:
         if L.n_robot:
             idx = L.robot().ravel()
             lo[idx], hi[idx] = flo, fhi
+            if pb.robot_force_limit is not None:  # per-step cap from the arm (robot.py)
+                hi[L.robot()] = np.minimum(fhi, pb.robot_force_limit)[:, None, None]
         if L.n_points:
             forces = np.concatenate([L.point(L.LAM_N), L.point(L.LAM_F).ravel()])
             lo[forces], hi[forces] = flo, fhi

@@ -161,6 +161,10 @@ class TrajectoryProblem:
             (False: quasi-static balance at every step).
         bounds: box bounds.
         gravity: world gravity vector, m/s^2.
+        robot_force_limit: None, or per-step upper bounds (shape (T,), N) on every robot force
+            component (normal and pyramid edge) at step t, tightening ``bounds.force``'s upper
+            bound; each >= ``bounds.force[0]``. Set by the arm layer (``robot.py``) from the
+            arm's torque margin.
     """
 
     environment: SignedDistanceField
@@ -178,6 +182,7 @@ class TrajectoryProblem:
     quasi_dynamic: bool = True
     bounds: Bounds = field(default_factory=Bounds)
     gravity: np.ndarray = field(default_factory=lambda: GRAVITY.copy())
+    robot_force_limit: np.ndarray | None = None
 
     def __post_init__(self):
         if not isinstance(self.environment, SignedDistanceField):
@@ -198,6 +203,18 @@ class TrajectoryProblem:
         if self.friction_edges < 4 or self.friction_edges % 2:
             raise ValueError(f"friction_edges must be an even number >= 4, got {self.friction_edges}")
         object.__setattr__(self, "gravity", _vector(self.gravity, 3, "gravity"))
+        if self.robot_force_limit is not None:
+            limit = np.asarray(self.robot_force_limit, dtype=np.float64)
+            if limit.ndim == 0:
+                limit = np.full(int(self.n_steps), float(limit))
+            if limit.shape != (int(self.n_steps),):
+                raise ValueError(f"robot_force_limit must have shape (n_steps,) = ({self.n_steps},), "
+                                 f"got {limit.shape}")
+            if np.any(np.isnan(limit)) or np.any(limit < self.bounds.force[0]) or np.any(limit <= 0):
+                raise ValueError(f"robot_force_limit must be > 0 and >= bounds.force lower "
+                                 f"{self.bounds.force[0]} N at every step, got {limit.tolist()}")
+            limit.setflags(write=False)
+            object.__setattr__(self, "robot_force_limit", limit)
         lo, hi = self.bounds.position
         for name in ("start", "goal"):
             p = getattr(self, name).translation

@@ -45,6 +45,17 @@ Schema (SI units: m, kg, s, N, rad; all paths relative to the task file)
     points = [[x, y, z], ...]          # object frame, m, 1..n points
     normals = [[nx, ny, nz], ...]      # inward (the direction the robot pushes), same count
     friction = 1.0                     # optional, >= 0, default 1
+    # force_limit = 5.0                # optional: upper bound on every robot force component,
+                                       # N; a number or a list of n_steps numbers
+
+    [arm]                              # optional: how to map the plan onto an arm (robot.py)
+    robot = "panda"                    # example-robot-data name or URDF path; default "panda"
+    base = [x, y, z, yaw]              # optional base placement (m, rad about world z);
+                                       # absent: the mapping searches one
+    patch_x = [x, y, z]                # optional object-frame x axis of the patch frame
+    tool_offset_position = [0, 0, 0]   # patchMtool translation, m (patch frame); default 0
+    tool_offset_rpy = [0, 0, 0]        # patchMtool rotation, roll-pitch-yaw, rad; default 0
+    point_contact = false              # rotation about the approach axis free (5-D)
 
     [start]                            # required; same keys for [goal]
     position = [x, y, z]               # world position of the object frame origin
@@ -108,6 +119,7 @@ __all__ = [
     "TASKS_DIR",
     "EnvironmentPart",
     "Task",
+    "TaskArm",
     "TaskError",
     "TaskOracleParameters",
     "builtin_tasks",
@@ -168,6 +180,25 @@ class TaskOracleParameters:
 
 
 @dataclass(frozen=True, eq=False)
+class TaskArm:
+    """The ``[arm]`` table: how :func:`stocs_pin.robot.map_to_robot` maps the plan.
+
+    Attributes:
+        robot: example-robot-data name or URDF path (default ``"panda"``).
+        base: ``oMbase`` (``pin.SE3``) from ``base = [x, y, z, yaw]``, or None (search).
+        patch_x: object-frame x axis of the patch frame, or None (default rule).
+        tool_offset: ``patchMtool`` (``pin.SE3``), or None (the arm's own).
+        point_contact: rotation about the approach axis free.
+    """
+
+    robot: str = "panda"
+    base: pin.SE3 | None = None
+    patch_x: tuple[float, float, float] | None = None
+    tool_offset: pin.SE3 | None = None
+    point_contact: bool = False
+
+
+@dataclass(frozen=True, eq=False)
 class EnvironmentPart:
     """One ``[[environment]]`` table: its type, its signed distance and, for meshes, the mesh.
 
@@ -195,6 +226,7 @@ class Task:
         mesh: the object mesh in the object frame (scaled), or None for a point-cloud object.
         oracle: per-task oracle parameters.
         environment_parts: the parts whose union is ``problem.environment``, in file order.
+        arm: the ``[arm]`` table, or None.
     """
 
     name: str
@@ -205,6 +237,7 @@ class Task:
     mesh: TriangleMesh | None
     oracle: TaskOracleParameters = field(default_factory=TaskOracleParameters)
     environment_parts: tuple[EnvironmentPart, ...] = ()
+    arm: TaskArm | None = None
 
     @property
     def n_points(self) -> int:
@@ -455,7 +488,7 @@ def _shape_phrase(shape: tuple) -> str:
 
 # =========================================================================== sections
 _TOP_KEYS = {"name", "description", "object", "environment", "robot", "start", "goal",
-             "settings", "bounds", "oracle"}  # fmt: skip
+             "settings", "bounds", "oracle", "arm"}  # fmt: skip
 _OBJECT_KEYS = {"mesh", "points", "scale", "resolution", "sampling", "seed", "mass", "com",
                 "inertia"}  # fmt: skip
 _ENV_KEYS = {
@@ -466,7 +499,8 @@ _ENV_KEYS = {
     "mesh": {"type", "mesh", "scale", "position", "quaternion_xyzw", "quaternion_wxyz",
              "resolution", "margin", "bounds"},
 }  # fmt: skip
-_ROBOT_KEYS = {"points", "normals", "friction"}
+_ROBOT_KEYS = {"points", "normals", "friction", "force_limit"}
+_ARM_KEYS = {"robot", "base", "patch_x", "tool_offset_position", "tool_offset_rpy", "point_contact"}
 _POSE_KEYS = {"position", "quaternion_xyzw", "quaternion_wxyz"}
 _SETTINGS_KEYS = {"n_steps", "dt", "friction", "friction_edges", "sliding", "quasi_dynamic",
                   "start_tolerance", "goal_tolerance", "gravity"}  # fmt: skip
@@ -632,6 +666,39 @@ def _read_robot(reader: _Reader) -> RobotContact:
     return RobotContact(points=points, normals=normals, friction=friction)
 
 
+def _read_force_limit(reader: _Reader, n_steps: int, bounds: Bounds):
+    if not reader.has("force_limit"):
+        return None
+    value = reader.table["force_limit"]
+    limit = np.full(n_steps, reader.number("force_limit")) if _is_number(value) else reader.array(
+        "force_limit", (n_steps,))
+    if np.any(limit <= 0) or np.any(limit < bounds.force[0]):
+        reader.key_error("force_limit", f"must be > 0 and >= [bounds] force lower {bounds.force[0]} N, "
+                                        f"got {limit.tolist()}")
+    return limit
+
+
+def _read_arm(reader: _Reader) -> TaskArm:
+    robot = reader.string("robot", "panda", nonempty=True)
+    base = None
+    if reader.has("base"):
+        x, y, z, yaw = reader.array("base", (4,))
+        base = pin.SE3(pin.utils.rotate("z", float(yaw)), np.array([x, y, z]))
+    patch_x = None
+    if reader.has("patch_x"):
+        v = reader.array("patch_x", (3,))
+        if np.linalg.norm(v) < 1e-9:
+            reader.key_error("patch_x", "must be non-zero")
+        patch_x = tuple(float(c) for c in v)
+    tool_offset = None
+    if reader.has("tool_offset_position") or reader.has("tool_offset_rpy"):
+        position = reader.array("tool_offset_position", (3,), np.zeros(3))
+        rpy = reader.array("tool_offset_rpy", (3,), np.zeros(3))
+        tool_offset = pin.SE3(pin.rpy.rpyToMatrix(rpy), position)
+    point_contact = reader.boolean("point_contact", False)
+    return TaskArm(robot, base, patch_x, tool_offset, point_contact)
+
+
 def _read_bounds(reader: _Reader) -> Bounds:
     default = Bounds()
     kwargs = {}
@@ -741,6 +808,11 @@ def load_task(path: str | os.PathLike, *, cache_dir: str | os.PathLike | None = 
     start = section("start", _POSE_KEYS).placement()
     goal = section("goal", _POSE_KEYS).placement()
     robot = _read_robot(section("robot", _ROBOT_KEYS)) if "robot" in data else None
+    force_limit = (_read_force_limit(section("robot", _ROBOT_KEYS), n_steps, bounds)
+                   if "robot" in data else None)
+    arm = _read_arm(section("arm", _ARM_KEYS)) if "arm" in data else None
+    if arm is not None and robot is None:
+        top.fail("[arm] needs a [robot] contact patch to map")
     body, points, mesh = _read_object(section("object", _OBJECT_KEYS), base)
     parts = _read_environment(label, data["environment"], base, cache_dir)
     environment = parts[0].sdf if len(parts) == 1 else Union([p.sdf for p in parts])
@@ -765,6 +837,7 @@ def load_task(path: str | os.PathLike, *, cache_dir: str | os.PathLike | None = 
             quasi_dynamic=quasi_dynamic,
             bounds=bounds,
             gravity=gravity,
+            robot_force_limit=force_limit,
         )
     except (TypeError, ValueError) as exc:  # pragma: no cover - the checks above come first
         raise TaskError(f"{label}: {exc}") from None
@@ -777,6 +850,7 @@ def load_task(path: str | os.PathLike, *, cache_dir: str | os.PathLike | None = 
         mesh=mesh,
         oracle=oracle,
         environment_parts=parts,
+        arm=arm,
     )
 
 
