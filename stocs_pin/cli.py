@@ -1,6 +1,7 @@
 """Command line: ``stocs-pin``.
 
-Exit codes: 0 success, 1 the solve did not converge, 2 bad input (file, key or value).
+Exit codes: 0 success, 1 the solve did not converge, 2 bad input (file, key or value),
+3 the arm cannot execute the plan (``--robot`` / ``robot``).
 """
 
 from __future__ import annotations
@@ -60,7 +61,84 @@ def _solve(args) -> int:
         npz, js = result.save(Path(args.out) / task.name)
         if not args.quiet:
             print(f"saved       {npz} and {js}")
-    return 0 if result.success else 1
+    if not result.success:
+        return 1
+    if args.robot is not None or args.base is not None:
+        out = None if args.out is None else Path(args.out) / f"{task.name}_arm"
+        return _map_and_report(args, result, task, out)
+    return 0
+
+
+# ------------------------------------------------------------------ robot mapping (robot.py)
+def _parse_base(text: str | None):
+    """``x,y,z,yaw`` (m, m, m, rad about world z) -> pin.SE3, or None."""
+    if text is None:
+        return None
+    from .robot import base_from_xyz_yaw
+
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 4 or not np.all(np.isfinite(values)):
+        raise ValueError(f"--base must be x,y,z,yaw (four numbers: m, m, m, rad), got {text!r}")
+    return base_from_xyz_yaw(*values)
+
+
+def _map_and_report(args, result, task, out) -> int:
+    from .robot import Arm, MappingOptions, map_to_robot, replan_for_robot, search_base
+
+    robot = args.robot or (task.arm.robot if task.arm is not None else "panda")
+    arm = Arm.load(robot)
+    point_contact = args.point_contact or (task.arm is not None and task.arm.point_contact)
+    options = MappingOptions(point_contact=point_contact, dynamic=args.dynamic)
+    base = _parse_base(args.base)
+    if args.search_base or (base is None and (task.arm is None or task.arm.base is None)):
+        plan, stats = search_base(result, task, arm, options)
+        base = plan.base
+        print(f"base search {stats['mapped']} placements mapped ({stats['reachable']} of "
+              f"{stats['candidates']} candidates within reach), {stats['feasible']} feasible, "
+              f"{stats['time']:.2f} s")
+    if getattr(args, "replan", False):
+        outcome = replan_for_robot(result, task, arm, base if base is not None else task.arm.base, options)
+        plan = outcome.plan
+        print(f"re-plan     {outcome.rounds} STOCS re-solve(s): {outcome.message}")
+    else:
+        plan = map_to_robot(result, task, arm, base, options)
+    xyzq = plan.base_array
+    print(f"arm         {arm.name}, tool {arm.tool_frame}, base xyz {np.round(xyzq[:3], 4).tolist()} "
+          f"quat xyzw {np.round(xyzq[3:], 4).tolist()}")
+    for line in plan.table():
+        print(line)
+    print(plan.message)
+    if out is not None:
+        npz, js = plan.save(out)
+        print(f"saved       {npz} and {js}")
+    return 0 if plan.ok else 3
+
+
+def _robot(args) -> int:
+    from .stocs import StocsResult
+
+    result = StocsResult.load(args.result)
+    task = _load_task(args.task)
+    stem = Path(args.result)
+    stem = stem.with_suffix("") if stem.suffix in (".npz", ".json") else stem
+    out = args.out if args.out is not None else stem.with_name(stem.name + "_arm")
+    return _map_and_report(args, result, task, out)
+
+
+def _add_robot_flags(parser, in_solve: bool) -> None:
+    help_robot = ("map the plan onto this robot after solving (example-robot-data name or URDF)"
+                  if in_solve else "robot (default: the task's [arm] robot, else panda)")
+    parser.add_argument("--robot", default=None, help=help_robot)
+    parser.add_argument("--base", default=None, metavar="X,Y,Z,YAW",
+                        help="base placement: m, m, m and rad about world z (default: the task's "
+                             "[arm] base, else a search)")
+    parser.add_argument("--search-base", action="store_true", help="search a base placement")
+    parser.add_argument("--point-contact", action="store_true",
+                        help="leave the rotation about the approach axis free (5-D targets)")
+    parser.add_argument("--dynamic", action="store_true", help="also check pin.rnea torques")
 
 
 def _print_summary(result) -> None:
@@ -98,7 +176,17 @@ def build_parser() -> argparse.ArgumentParser:
     sol.add_argument("--oracle", default="TAMVO+SD+TS",
                      help="MVO, TAMVO, TAMVO+SD, TAMVO+TS, TAMVO+SD+TS (default) or ALL")
     sol.add_argument("--out", type=Path, default=None, help="folder for the result (.npz + .json)")
+    _add_robot_flags(sol, in_solve=True)
     sol.set_defaults(func=_solve)
+    rob = sub.add_parser("robot", help="map a saved result onto a robot arm (IK, torques, collisions)")
+    rob.add_argument("result", type=Path, help="result file (.npz or .json, or their common stem)")
+    rob.add_argument("--task", required=True, help="the result's task file or built-in name")
+    _add_robot_flags(rob, in_solve=False)
+    rob.add_argument("--replan", action="store_true",
+                     help="re-plan with a robot force bound while the torques exceed the limits")
+    rob.add_argument("--out", type=Path, default=None,
+                     help="arm plan path stem (default: RESULT_arm next to the result)")
+    rob.set_defaults(func=_robot)
     show = sub.add_parser("show", help="summarise a saved result")
     show.add_argument("result", type=Path, help="result file (.npz or .json, or their common stem)")
     show.set_defaults(func=_show)

@@ -1241,14 +1241,15 @@ def _search(mapper: _Mapper, search: BaseSearchOptions) -> tuple[ArmPlan, dict]:
 # =========================================================================== re-planning
 def robot_force_limit(plan: ArmPlan, result, task, arm: Arm, safety: float = 0.9) -> tuple[np.ndarray, str]:
     """Per-step bound ``c_t`` on every robot force component that keeps the torques of
-    ``plan``'s joint path (the mapping of ``result``) inside ``safety * effortLimit``.
+    ``plan``'s joint path (the mapping of ``result``) inside the effort limits.
 
     Contact j's force is ``u_n n_j + sum_k u_k e_jk`` (world directions at the planned pose)
     with ``0 <= u <= c_t`` and ``sum_k u_k <= mu u_n``, so joint i's torque from the patch
     is at most ``c_t s_ti``, ``s_ti = sum_j (|J_i^T w(n_j)| + mu max_k |J_i^T w(e_jk)|)`` with
     ``w(d)`` the unit wrench of direction ``d`` at point j (about the tool origin) and ``J``
     the LOCAL_WORLD_ALIGNED tool Jacobian at ``q_t``. Hence
-    ``c_t = min_i (safety effortLimit_i - |g_i(q_t)|) / s_ti``.
+    ``c_t = safety min_i (effortLimit_i - |g_i(q_t)|) / s_ti`` (``safety`` < 1 leaves room
+    for the joint path moving when the plan changes).
 
     Returns ``(c, reason)``; ``reason`` is empty, or says why no positive bound exists
     (gravity alone exceeds a joint's effort at some step).
@@ -1261,7 +1262,7 @@ def robot_force_limit(plan: ArmPlan, result, task, arm: Arm, safety: float = 0.9
     R_base = base.rotation
     k, mu = pb.friction_edges, pb.robot.friction
     dirs_b = np.concatenate([pb.robot.normals[:, None, :], pyramid_edges(pb.robot.normals, k)], axis=1)
-    effort = safety * model.effortLimit
+    effort = model.effortLimit
     limits = np.zeros(len(plan.q))
     reason = ""
     for t, (q, oMb) in enumerate(zip(plan.q, result.poses)):
@@ -1277,11 +1278,11 @@ def robot_force_limit(plan: ArmPlan, result, task, arm: Arm, safety: float = 0.9
         if np.any(room <= 0):
             j = int(np.argmin(room))
             reason = (f"gravity alone needs {abs(g[j]):.2f} N m at {model.names[int(arm._joint_of_v[j])]} "
-                      f"(step {t}), more than {safety:g} x its effort limit {model.effortLimit[j]:.2f} N m")
+                      f"(step {t}), more than its effort limit {model.effortLimit[j]:.2f} N m")
             limits[t] = 0.0
             continue
         with np.errstate(divide="ignore"):
-            limits[t] = float(np.min(np.where(s > 1e-12, room / s, np.inf)))
+            limits[t] = safety * float(np.min(np.where(s > 1e-12, room / s, np.inf)))
     return limits, reason
 
 
