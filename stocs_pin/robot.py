@@ -703,13 +703,23 @@ def _bvh(vertices, faces) -> coal.BVHModelOBBRSS:
 
 @dataclass(frozen=True)
 class CollisionReport:
-    """One step's collision check: the smallest distance over all checked pairs (m; <= 0
-    in contact or penetrating; Coal gives penetration depths for primitives only) and the
-    colliding pairs as ``(arm geometry, other)`` names."""
+    """One step's collision check.
+
+    Attributes:
+        min_distance: the smallest distance over the checked pairs, m, exact when below the
+            scene's ``window`` (<= 0 in contact or penetrating; Coal gives penetration depths
+            for primitives, 0 for intersecting meshes), else equal to ``window`` (a lower
+            bound: no pair is nearer).
+        closest_pair: its pair ``(arm geometry, other)`` names (empty beyond the window).
+        colliding: the pairs closer than the collision margin (touching counts).
+        distances: per collision pair of ``CollisionScene.geom_model``, the exact distance
+            of the pairs within the window, ``inf`` for the others.
+    """
 
     min_distance: float
     closest_pair: tuple[str, str]
     colliding: tuple[tuple[str, str], ...]
+    distances: np.ndarray
 
 
 class CollisionScene:
@@ -721,10 +731,18 @@ class CollisionScene:
     Pairs: every arm geometry except the base link against every environment part; every
     arm geometry except the patch geometry against the object; the model's self-collision
     pairs. ``base_pairs`` (base link vs environment) are checked once for the placement.
+
+    Broad phase: one ``pin.computeCollisions`` with Coal's security margin set to
+    ``window`` (m, default 5 cm) flags the pairs nearer than the window (fast: bounding
+    volumes prune the meshes); only those get an exact ``pin.computeDistance``. Exact mesh
+    distances are the expensive part (the 24k-face pillow against a link: ~2 ms each).
     """
 
-    def __init__(self, arm: Arm, environment_parts, object_mesh=None):
+    def __init__(self, arm: Arm, environment_parts, object_mesh=None, window: float = 0.05):
+        if not (np.isfinite(window) and window > 0):
+            raise ValueError(f"CollisionScene window must be > 0 m, got {window!r}")
         self.arm = arm
+        self.window = float(window)
         gm = arm.collision_model.copy()
         gm.removeAllCollisionPairs()
         n_arm = gm.ngeoms
@@ -753,6 +771,8 @@ class CollisionScene:
             gm.addCollisionPair(pin.CollisionPair(pair.first, pair.second))
         self.geom_model = gm
         self.geom_data = pin.GeometryData(gm)
+        for request in self.geom_data.collisionRequests:
+            request.security_margin = self.window
         self.base = pin.SE3.Identity()
         self._names = [g.name for g in gm.geometryObjects]
 
@@ -789,14 +809,19 @@ class CollisionScene:
         if self.object_id is not None and oMb is not None:
             gm.geometryObjects[self.object_id].placement = self.base.actInv(oMb)
         pin.updateGeometryPlacements(model, self.arm.data, gm, gd, q)
-        k = pin.computeDistances(gm, gd)
-        pin.computeCollisions(gm, gd, False)
-        dist = np.array([r.min_distance for r in gd.distanceResults])
-        hit = np.array([r.isCollision() for r in gd.collisionResults]) | (dist < margin)
+        pin.computeCollisions(gm, gd, False)  # with the window as security margin
         pairs = gm.collisionPairs
-        colliding = tuple((self._names[pairs[int(i)].first], self._names[pairs[int(i)].second]) for i in np.flatnonzero(hit))
-        closest = (self._names[pairs[int(k)].first], self._names[pairs[int(k)].second]) if len(pairs) else ("", "")
-        return CollisionReport(float(dist[k]) if len(pairs) else math.inf, closest, colliding)
+        dist = np.full(len(pairs), np.inf)
+        for k, res in enumerate(gd.collisionResults):
+            if res.isCollision():
+                dist[k] = pin.computeDistance(gm, gd, k).min_distance
+        hit = np.flatnonzero(dist <= margin)
+        colliding = tuple((self._names[pairs[int(i)].first], self._names[pairs[int(i)].second]) for i in hit)
+        if len(pairs) and np.isfinite(dist).any():
+            k = int(np.argmin(dist))
+            closest = (self._names[pairs[k].first], self._names[pairs[k].second])
+            return CollisionReport(min(float(dist[k]), self.window), closest, colliding, dist)
+        return CollisionReport(self.window, ("", ""), colliding, dist)
 
 
 def _transform(M: pin.SE3) -> coal.Transform3s:
@@ -1114,7 +1139,7 @@ class _Mapper:
             if self.scene is not None:
                 col = self.scene.check(q[t], self.poses[t], opts.collision_margin)
             else:
-                col = CollisionReport(math.inf, ("", ""), ())
+                col = CollisionReport(math.inf, ("", ""), (), np.zeros(0))
             steps.append(StepReport(
                 step=t, reached=ik.reached, position_error=ik.position_error,
                 rotation_error=ik.rotation_error, iterations=ik.iterations, restarted=restarted,

@@ -200,9 +200,12 @@ def _coal_distance(scene: CollisionScene, i: int, j: int) -> float:
 
 def test_collisions_detected_clear_and_equal_to_coal(panda):
     q = panda.q_reference
-    hand_z = panda.tool_placement(q).translation[2]
-    # A table top high through the arm: collision; the same table low: clear.
-    for offset, expect_hit in ((hand_z + 0.2, True), (-0.05, False)):
+    probe = CollisionScene(panda, [EnvironmentPart("plane", HalfSpace([0, 0, 1], 0.0))])
+    probe.check(q)
+    lowest = min(_coal_distance(probe, p.first, p.second) for p in probe.geom_model.collisionPairs
+                 if p.second in probe.env_ids)  # height of the lowest non-base link
+    # A table top 20 cm up through the arm: collision; 2 cm below the lowest link: clear.
+    for offset, expect_hit in ((lowest + 0.2, True), (lowest - 0.02, False)):
         parts = [EnvironmentPart("plane", HalfSpace([0, 0, 1], offset)),
                  EnvironmentPart("box", Box(pin.SE3(np.eye(3), np.array([2.0, 0, offset])), [0.1, 0.1, 0.1]))]
         scene = CollisionScene(panda, parts)
@@ -210,13 +213,20 @@ def test_collisions_detected_clear_and_equal_to_coal(panda):
         report = scene.check(q)
         assert bool(report.colliding) == expect_hit
         assert (report.min_distance <= 0) == expect_hit
-        env = scene.env_ids[0]
+        n_exact = 0
         for k, pair in enumerate(scene.geom_model.collisionPairs):
-            if pair.second == env:
-                ours = scene.geom_data.distanceResults[k].min_distance
-                assert abs(ours - _coal_distance(scene, pair.first, pair.second)) < 1e-9
-                if not expect_hit:
-                    assert ours > 0
+            coal_d = _coal_distance(scene, pair.first, pair.second)
+            if np.isfinite(report.distances[k]):  # within the window: Coal's exact distance
+                assert abs(report.distances[k] - coal_d) < 1e-9
+                n_exact += 1
+            else:  # pruned by the broad phase: truly farther than the window
+                assert coal_d >= scene.window - 1e-9
+            if not expect_hit and pair.second in scene.env_ids:
+                assert coal_d > 0
+        assert n_exact >= 1
+        if not expect_hit:
+            assert abs(report.min_distance - 0.02) < 1e-6  # the lowest link, 2 cm above the table
+        assert np.isclose(report.min_distance, min(np.min(report.distances), scene.window))
 
 
 def test_moving_the_base_moves_the_scene(panda):
