@@ -41,14 +41,21 @@ Per step, Gauss-Newton on the SE(3) error ``e = log6(toolMtarget)`` (LOCAL frame
 Jacobian ``-Jlog6(targetMtool) J_LOCAL`` and steps ``pin.integrate``-d from the previous
 step's solution (the first step from ``q0``, then a seeded multi-start). Two step rules
 are available (:class:`IKMethod`): damped least squares with clamping to the joint limits
-(default) and a small box-constrained QP on proxsuite. ``tools/bench_robot.py`` measures
-both: on the Panda they reach the same targets (random FK targets and the built-in plans)
-and DLS is several times faster per step (no QP set-up per iteration), so DLS is the
-default; the QP is kept for arms whose limits are active along the path. A step is
+(default) and a small box-constrained QP on proxsuite. ``tools/bench_robot.py`` measured
+both on 200 random Panda FK targets: from a perturbed configuration (as along a trajectory)
+DLS reached 199/200 in a median 0.18 ms, the QP 200/200 in 4.4 ms; from the reference
+configuration with restarts both reached 200/200 (0.37 ms vs 22 ms). Mapping an 11-step
+plan takes 8 ms with DLS and 59 ms with the QP, with the same executable plans. The QP's
+set-up per iteration costs more than its exact limit handling gains on the Panda, so DLS is
+the default; the QP is kept for arms whose limits are active along the path. A step is
 *reached* when the position error is below ``IKOptions.position_tolerance`` (default
 1e-4 m) and the rotation error (``|log3(R_tool^T R_target)|``, or the angle between the
 approach axes in point-contact mode) below ``IKOptions.rotation_tolerance`` (1e-3 rad).
-An unreached step is reported with its residual, never clipped and called done.
+An unreached step is reported with its residual, never clipped and called done. A step
+is *ok* (:attr:`StepReport.ok`) when reached, no joint within ``limit_tolerance`` (1e-6
+rad) of a position limit (a clamped joint is reported, not trusted), every joint velocity
+within ``model.velocityLimit``, every torque within ``model.effortLimit`` and no pair in
+collision; :attr:`ArmPlan.ok` when every step is.
 
 Collisions (Coal through ``pin.GeometryModel``)
 -----------------------------------------------
