@@ -462,16 +462,16 @@ class BaseSearchOptions:
         n_angles: bearings per ring (default 12).
         yaw_offsets: yaw offsets from facing the centroid, rad (default 0, +-30 deg).
         height: base height, m (default 0: the table top the task stands on).
-        max_candidates: at most this many full mappings (default 60).
-        enough_feasible: stop after this many feasible placements (default 6).
+        max_candidates: at most this many mappings (default 180: the whole default grid).
+        enough_feasible: stop after this many feasible placements (default 8).
     """
 
     radii: tuple[float, ...] = (0.35, 0.45, 0.55, 0.65, 0.75)
     n_angles: int = 12
     yaw_offsets: tuple[float, ...] = (0.0, math.radians(30.0), -math.radians(30.0))
     height: float = 0.0
-    max_candidates: int = 60
-    enough_feasible: int = 6
+    max_candidates: int = 180
+    enough_feasible: int = 8
 
     def __post_init__(self):
         radii = tuple(float(r) for r in self.radii)
@@ -1093,7 +1093,10 @@ class _Mapper:
                     f"{self.options.base_tolerance * 1e3:g} mm, MappingOptions.base_tolerance)")
         return None
 
-    def map(self, base: pin.SE3) -> ArmPlan:
+    def map(self, base: pin.SE3, fail_fast: bool = False) -> ArmPlan | None:
+        """The plan at ``base``. ``fail_fast`` (the base search): return None at the first
+        step that is unreached, at a joint limit or too fast, with ``self.good_steps`` the
+        number of steps before it."""
         arm, opts, model = self.arm, self.options, self.arm.model
         err = self.base_error(base)
         if err is not None:
@@ -1104,9 +1107,15 @@ class _Mapper:
         q_prev = self.q0
         for t, oMtool in enumerate(self.oMtargets):
             ik, restarted = _solve_with_restarts(arm, base.actInv(oMtool), q_prev, opts.ik, opts.point_contact, rng)
+            if fail_fast:
+                too_fast = t > 0 and np.any(np.abs(pin.difference(model, q_prev, ik.q)) / self.dt > model.velocityLimit)
+                if not ik.reached or too_fast or arm.joints_at_limit(ik.q, opts.limit_tolerance):
+                    self.good_steps = t
+                    return None
             qs.append(ik.q)
             iks.append((ik, restarted))
             q_prev = ik.q
+        self.good_steps = T
         q = np.array(qs)
         # Velocities by finite differences on the configuration manifold.
         dq = np.zeros((T, nv))
@@ -1218,7 +1227,8 @@ def search_base(result, task, arm: Arm, options: MappingOptions = MappingOptions
 
     Returns the plan of the feasible placement with the largest :attr:`ArmPlan.margin`, or,
     when none is feasible, the best infeasible one with a message saying so; and counts
-    ``{"candidates", "reachable", "mapped", "feasible", "time"}``.
+    ``{"candidates", "reachable", "mapped", "feasible", "time"}``. A candidate's mapping
+    stops at its first unreached, limit-bound or too-fast step (``fail_fast``).
     """
     return _search(_Mapper(result, task, arm, options), search)
 
@@ -1240,18 +1250,20 @@ def _search(mapper: _Mapper, search: BaseSearchOptions) -> tuple[ArmPlan, dict]:
                 candidates.append((far, base))
     reachable = [(far, b) for far, b in candidates if far <= reach]
     reachable.sort(key=lambda fb: fb[0])
-    feasible, tried, best_bad = [], 0, None
+    feasible, tried, best_bad, best_good = [], 0, None, -1
     for _, base in reachable:
         if tried >= search.max_candidates or len(feasible) >= search.enough_feasible:
             break
         if mapper.base_error(base) is not None:
             continue
         tried += 1
-        plan = mapper.map(base)
-        if plan.ok:
+        plan = mapper.map(base, fail_fast=True)
+        if plan is not None and plan.ok:
             feasible.append(plan)
-        elif best_bad is None or sum(s.ok for s in plan.steps) > sum(s.ok for s in best_bad.steps):
-            best_bad = plan
+            continue
+        good = mapper.good_steps if plan is None else sum(s.ok for s in plan.steps)
+        if good > best_good:
+            best_bad, best_good = base, good
     stats = {"candidates": len(candidates), "reachable": len(reachable), "mapped": tried,
              "feasible": len(feasible), "time": time.perf_counter() - t0}
     if feasible:
@@ -1264,6 +1276,7 @@ def _search(mapper: _Mapper, search: BaseSearchOptions) -> tuple[ArmPlan, dict]:
         raise ArmError(f"base search: no candidate placement within the arm's reach ({reach:.2f} m) "
                        f"of every target and outside the environment ({len(candidates)} candidates, "
                        f"radii {list(search.radii)} m around {np.round(centre, 3).tolist()})")
+    best_bad = mapper.map(best_bad)  # the full report of the best infeasible placement
     best_bad.message = (f"NO feasible base found ({tried} placements mapped of {len(reachable)} within "
                         f"reach); best has {sum(s.ok for s in best_bad.steps)}/{len(best_bad.steps)} good "
                         f"steps: {best_bad.message}")

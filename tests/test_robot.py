@@ -320,6 +320,17 @@ def test_end_to_end_with_base_search(panda, solved, name):
     _check_plan_independently(fixed, task, result, panda)
 
 
+@pytest.mark.parametrize("name", ["sphere_roll", "box_step", "blob_pivot"])
+def test_other_builtin_tasks_map_at_their_file_base(panda, name):
+    task = load_builtin(name)
+    result = solve(task.problem, task.points, stocs_options_for(task, verbose=False))
+    assert result.success, result.message
+    plan = map_to_robot(result, task, panda)  # the [arm] base of the file
+    assert plan.ok, plan.message
+    assert np.allclose(plan.base.homogeneous, task.arm.base.homogeneous)
+    _check_plan_independently(plan, task, result, panda)
+
+
 def test_arm_plan_files_round_trip(panda, solved, tmp_path):
     task, result = solved["box_push"]
     plan = map_to_robot(result, task, panda, options=MappingOptions(dynamic=True))
