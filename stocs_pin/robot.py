@@ -43,9 +43,9 @@ step's solution (the first step from ``q0``, then a seeded multi-start). Two ste
 are available (:class:`IKMethod`): damped least squares with clamping to the joint limits
 (default) and a small box-constrained QP on proxsuite. ``tools/bench_robot.py`` measured
 both on 200 random Panda FK targets: from a perturbed configuration (as along a trajectory)
-DLS reached 199/200 in a median 0.18 ms, the QP 200/200 in 4.4 ms; from the reference
-configuration with restarts both reached 200/200 (0.37 ms vs 22 ms). Mapping an 11-step
-plan takes 8 ms with DLS and 59 ms with the QP, with the same executable plans. The QP's
+DLS reached 199/200 in a median 0.2 ms, the QP 200/200 in about 4 ms; from the reference
+configuration with restarts both reached 200/200 (0.38 ms vs 14 ms). Mapping an 11-step
+plan takes 7 ms with DLS and 34-55 ms with the QP, with the same executable plans. The QP's
 set-up per iteration costs more than its exact limit handling gains on the Panda, so DLS is
 the default; the QP is kept for arms whose limits are active along the path. A step is
 *reached* when the position error is below ``IKOptions.position_tolerance`` (default

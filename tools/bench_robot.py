@@ -119,8 +119,7 @@ def bench_sofa(arm: Arm, repeats: int) -> None:
             per_step.append(time.perf_counter() - t0)
     print(f"  collision check per step (distances + collisions of every pair): median "
           f"{statistics.median(per_step) * 1e3:.2f} ms, max {max(per_step) * 1e3:.2f} ms")
-    # A pose deliberately inside the sofa: the arm's tool in the seat.
-    seat = np.array([0.25, 0.45, 0.3])
+    # The reference configuration in front of the sofa (no pair within the window).
     base = base_from_xyz_yaw(0.9, 0.45, 0.0, np.pi)
     scene.set_base(base)
     times = []
@@ -128,9 +127,8 @@ def bench_sofa(arm: Arm, repeats: int) -> None:
         t0 = time.perf_counter()
         rep = scene.check(arm.q_reference, result.poses[0])
         times.append(time.perf_counter() - t0)
-    del seat
     print(f"  check at the reference configuration from base (0.9, 0.45): median "
-          f"{statistics.median(times) * 1e3:.2f} ms, min distance {rep.min_distance:.3f} m, "
+          f"{statistics.median(times) * 1e3:.2f} ms, min distance {rep.min_distance:.3f} m (the 5 cm window: nothing nearer), "
           f"{len(rep.colliding)} colliding pairs")
 
 
