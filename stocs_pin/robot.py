@@ -169,8 +169,11 @@ class Arm:
         collision_model, visual_model: ``pin.GeometryModel`` of the same robot.
         tool_frame: name of the tool frame; ``tool_frame_id`` its index in ``model.frames``.
         tool_offset: ``patchMtool``, the tool frame's placement in the contact patch frame.
-        patch_geometry: indices (collision model) of the geometry at the contact patch: the
-            geometry of the tool frame's parent joint, never checked against the object.
+        patch_geometry: indices (collision model) of the geometry at the contact patch, never
+            checked against the object: the geometry on the frames named by ``patch_frames``,
+            by default the tool's body (the nearest BODY frame above the tool frame) and the
+            frames after it on the same joint (Panda: ``panda_hand`` and both fingers, not
+            ``panda_link7``).
         base_geometry: indices of the geometry on the universe joint (the base link),
             checked only for the base placement (``MappingOptions.base_tolerance``).
         q_reference: the starting configuration of the IK (erd's ``q0`` or the neutral).
@@ -178,7 +181,8 @@ class Arm:
 
     def __init__(self, name: str, model: pin.Model, collision_model: pin.GeometryModel,
                  visual_model: pin.GeometryModel, tool_frame: str,
-                 tool_offset: pin.SE3 | None = None, q_reference: np.ndarray | None = None):
+                 tool_offset: pin.SE3 | None = None, q_reference: np.ndarray | None = None,
+                 patch_frames: tuple[str, ...] | None = None):
         self.name = name
         self.model = model
         self.collision_model = collision_model
@@ -189,13 +193,29 @@ class Arm:
                            f"{_close(tool_frame, frames)}")
         self.tool_frame = tool_frame
         self.tool_frame_id = model.getFrameId(tool_frame)
+        if tool_offset is not None and not isinstance(tool_offset, pin.SE3):
+            raise ArmError(f"tool_offset must be a pin.SE3, got {type(tool_offset).__name__}")
         self.tool_offset = pin.SE3.Identity() if tool_offset is None else pin.SE3(tool_offset)
-        if not isinstance(self.tool_offset, pin.SE3):
-            raise ArmError("tool_offset must be a pin.SE3")
         self.data = model.createData()
-        tool_joint = model.frames[self.tool_frame_id].parentJoint
         geoms = collision_model.geometryObjects
-        self.patch_geometry = tuple(i for i, g in enumerate(geoms) if g.parentJoint == tool_joint)
+        if patch_frames is None:
+            tool_joint = model.frames[self.tool_frame_id].parentJoint
+            body, seen = self.tool_frame_id, set()
+            while model.frames[body].type != pin.FrameType.BODY or body == self.tool_frame_id:
+                seen.add(body)
+                body = model.frames[body].parentFrame
+                if body in seen or body == 0:
+                    body = self.tool_frame_id
+                    break
+            patch_ids = {i for i, f in enumerate(model.frames) if i >= body and f.parentJoint == tool_joint}
+        else:
+            for fname in patch_frames:
+                if not model.existFrame(fname):
+                    raise ArmError(f"robot {name!r} has no frame {fname!r} (patch_frames); closest "
+                                   f"frame names: {_close(fname, frames)}")
+            patch_ids = {model.getFrameId(f) for f in patch_frames}
+        self.patch_frames = tuple(model.frames[i].name for i in sorted(patch_ids))
+        self.patch_geometry = tuple(i for i, g in enumerate(geoms) if g.parentFrame in patch_ids)
         self.base_geometry = tuple(i for i, g in enumerate(geoms) if g.parentJoint == 0)
         q_ref = pin.neutral(model) if q_reference is None else np.asarray(q_reference, float)
         self.q_reference = np.clip(q_ref, model.lowerPositionLimit, model.upperPositionLimit)
@@ -216,7 +236,8 @@ class Arm:
     # ------------------------------------------------------------------ loading
     @classmethod
     def load(cls, robot: str = "panda", *, tool_frame: str | None = None,
-             tool_offset: pin.SE3 | None = None, package_dirs=(), locked_joints=None) -> Arm:
+             tool_offset: pin.SE3 | None = None, package_dirs=(), locked_joints=None,
+             patch_frames: tuple[str, ...] | None = None) -> Arm:
         """Load an example-robot-data robot by name, or a URDF file with its package dirs.
 
         Parameters:
@@ -227,6 +248,8 @@ class Arm:
             package_dirs: folders searched for ``package://`` meshes of a URDF.
             locked_joints: ``{joint name: value}`` removed from the model
                 (``pin.buildReducedModel``); default per robot (Panda: both fingers at 0).
+            patch_frames: frames whose geometry touches the object at the patch (default:
+                the rule of :attr:`patch_geometry`).
         """
         path = Path(str(robot)).expanduser()
         defaults = ROBOT_DEFAULTS.get(str(robot).lower())
@@ -272,7 +295,7 @@ class Arm:
                 keep_q[model.idx_qs[jid] : model.idx_qs[jid] + model.nqs[jid]] = False
             model, (collision, visual) = pin.buildReducedModel(model, [collision, visual], ids, q_lock)
             q_ref = None if q_ref is None else q_ref[keep_q]
-        return cls(name, model, collision, visual, tool_frame, tool_offset, q_ref)
+        return cls(name, model, collision, visual, tool_frame, tool_offset, q_ref, patch_frames)
 
     # ------------------------------------------------------------------ kinematics
     def tool_placement(self, q: np.ndarray) -> pin.SE3:

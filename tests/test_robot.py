@@ -63,13 +63,16 @@ def test_panda_model_and_tool_frame(panda):
     assert panda.model.nq == 7  # fingers locked
     assert panda.tool_frame == "panda_hand_tcp"
     names = {panda.collision_model.geometryObjects[i].name for i in panda.patch_geometry}
-    assert "panda_hand_0" in names and any("finger" in n for n in names)
+    assert names == {"panda_hand_0"} | {f"panda_{side}finger_{k}" for side in ("left", "right") for k in range(4)}
+    assert "panda_link7" not in panda.patch_frames  # the wrist is checked against the object
     assert all("link0" in panda.collision_model.geometryObjects[i].name for i in panda.base_geometry)
 
 
 def test_ur5_loads_with_tool0():
     arm = Arm.load("ur5")
     assert arm.model.nq == 6 and arm.tool_frame == "tool0"
+    assert "wrist_3_link" in arm.patch_frames and "wrist_2_link" not in arm.patch_frames
+    assert arm.patch_geometry
 
 
 def test_urdf_path_with_package_dirs(panda):
