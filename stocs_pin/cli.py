@@ -90,8 +90,7 @@ def _map_and_report(args, result, task, out) -> int:
 
     robot = args.robot or (task.arm.robot if task.arm is not None else "panda")
     arm = Arm.load(robot)
-    point_contact = args.point_contact or (task.arm is not None and task.arm.point_contact)
-    options = MappingOptions(point_contact=point_contact, dynamic=args.dynamic)
+    options = MappingOptions(point_contact=True if args.point_contact else None, dynamic=args.dynamic)
     base = _parse_base(args.base)
     if args.search_base or (base is None and (task.arm is None or task.arm.base is None)):
         plan, stats = search_base(result, task, arm, options)

@@ -422,7 +422,8 @@ class MappingOptions:
 
     Attributes:
         ik: IK settings.
-        point_contact: rotation about the approach axis free (5-D targets).
+        point_contact: rotation about the approach axis free (5-D targets); None: the
+            task's ``[arm] point_contact``, else False.
         patch_x: object-frame direction of the patch frame's x axis (projected
             perpendicular to the approach axis); None: the task's ``[arm] patch_x``, else
             the default rule of :func:`patch_frame`.
@@ -439,7 +440,7 @@ class MappingOptions:
     """
 
     ik: IKOptions = field(default_factory=IKOptions)
-    point_contact: bool = False
+    point_contact: bool | None = None
     patch_x: tuple[float, float, float] | None = None
     tool_offset: pin.SE3 | None = None
     q0: tuple[float, ...] | None = None
@@ -1097,6 +1098,9 @@ class _Mapper:
         self.poses = result.poses
         self.bMpatch = patch_frame(pb.robot.points, pb.robot.normals, _patch_x(task, options))
         self.patchMtool = _tool_offset(task, arm, options)
+        arm_data = getattr(task, "arm", None)
+        self.point_contact = bool(options.point_contact if options.point_contact is not None
+                                  else arm_data is not None and arm_data.point_contact)
         self.oMtargets = tool_targets(self.poses, self.bMpatch, self.patchMtool)
         self.scene = CollisionScene(arm, task.environment_parts, task.mesh) if options.check_collisions else None
         q0 = arm.q_reference if options.q0 is None else np.asarray(options.q0, float)
@@ -1129,7 +1133,7 @@ class _Mapper:
         qs, iks = [], []
         q_prev = self.q0
         for t, oMtool in enumerate(self.oMtargets):
-            ik, restarted = _solve_with_restarts(arm, base.actInv(oMtool), q_prev, opts.ik, opts.point_contact, rng)
+            ik, restarted = _solve_with_restarts(arm, base.actInv(oMtool), q_prev, opts.ik, self.point_contact, rng)
             if fail_fast:
                 too_fast = t > 0 and np.any(np.abs(pin.difference(model, q_prev, ik.q)) / self.dt > model.velocityLimit)
                 if not ik.reached or too_fast or arm.joints_at_limit(ik.q, opts.limit_tolerance):
@@ -1189,7 +1193,7 @@ class _Mapper:
                 min_distance=col.min_distance, closest_pair=col.closest_pair, colliding=col.colliding))
         plan = ArmPlan(robot=arm.name, tool_frame=arm.tool_frame, base=pin.SE3(base), q=q, tau=tau,
                        tau_dynamic=tau_dyn, targets=np.array([pin.SE3ToXYZQUAT(M) for M in self.oMtargets]),
-                       wrenches=wrenches, steps=steps, dt=self.dt, point_contact=opts.point_contact)
+                       wrenches=wrenches, steps=steps, dt=self.dt, point_contact=self.point_contact)
         plan.message = _plan_message(plan)
         return plan
 
