@@ -130,6 +130,20 @@ def test_ik_reaches_forward_kinematics_targets(panda, method):
         assert np.all(res.q >= lo) and np.all(res.q <= hi)
 
 
+def test_ik_reaches_fk_targets_from_the_reference_with_restarts(panda):
+    rng = np.random.default_rng(10)
+    for _ in range(10):
+        target = panda.tool_placement(panda.random_configuration(rng))
+        res = solve_ik(panda, target, panda.q_reference)
+        for _ in range(12):  # what map_to_robot does with IKOptions.restarts
+            if res.reached:
+                break
+            res = solve_ik(panda, target, panda.random_configuration(rng))
+        reached = panda.tool_placement(res.q)
+        assert np.linalg.norm(reached.translation - target.translation) < 1e-6
+        assert _rot_err(reached, target) < 1e-6
+
+
 def test_point_contact_ik_leaves_the_approach_rotation_free(panda):
     rng = np.random.default_rng(1)
     q_true = panda.random_configuration(rng)
@@ -493,3 +507,22 @@ def test_cli_robot_subcommand(solved, tmp_path, capsys):
 def test_cli_solve_with_robot(tmp_path, capsys):
     assert main(["-q", "solve", "box_push", "--robot", "panda", "--out", str(tmp_path)]) == 0
     assert ArmPlan.load(tmp_path / "box_push_arm").ok
+
+
+def test_point_contact_mapping_matches_position_and_approach(panda, solved):
+    task, result = solved["box_push"]
+    plan = map_to_robot(result, task, panda, options=MappingOptions(point_contact=True))
+    assert plan.point_contact and all(s.reached for s in plan.steps)
+    for q, row in zip(plan.q, plan.targets):
+        target = pin.XYZQUATToSE3(row)
+        tool = plan.base * panda.tool_placement(q)
+        assert np.linalg.norm(tool.translation - target.translation) < 1e-4
+        assert tool.rotation[:, 2] @ target.rotation[:, 2] > math.cos(1e-3)
+
+
+def test_cli_replan_flag_when_the_torques_already_fit(solved, tmp_path, capsys):
+    task, result = solved["box_push"]
+    stem = tmp_path / "box_push"
+    result.save(stem)
+    assert main(["robot", str(stem), "--task", "box_push", "--replan"]) == 0
+    assert "torques fit without re-planning" in capsys.readouterr().out
