@@ -119,6 +119,7 @@ __all__ = [
     "ReplanResult",
     "StepReport",
     "base_from_xyz_yaw",
+    "ik_error",
     "map_to_robot",
     "patch_frame",
     "patch_wrench",
@@ -580,6 +581,16 @@ def _swing_target(oMtool: pin.SE3, target: pin.SE3) -> pin.SE3:
     return pin.SE3(R, target.translation)
 
 
+def ik_error(arm: Arm, q: np.ndarray, target: pin.SE3) -> tuple[np.ndarray, np.ndarray]:
+    """``e(q) = log6(toolMtarget)`` (LOCAL tool frame, ``[v, w]``) and its Jacobian
+    ``de/dq = -Jlog6(targetMtool) J_LOCAL(q)`` (6 x nv, w.r.t. ``pin.integrate`` steps)."""
+    model, data, fid = arm.model, arm.data, arm.tool_frame_id
+    pin.forwardKinematics(model, data, q)
+    fMt = pin.updateFramePlacement(model, data, fid).actInv(target)
+    J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL)
+    return pin.log6(fMt).vector, -pin.Jlog6(fMt.inverse()) @ J
+
+
 def solve_ik(arm: Arm, target: pin.SE3, q_init: np.ndarray, options: IKOptions = IKOptions(),
              point_contact: bool = False) -> IKResult:
     """Gauss-Newton IK of ``arm``'s tool frame onto ``target`` (base frame) from ``q_init``.
@@ -596,15 +607,14 @@ def solve_ik(arm: Arm, target: pin.SE3, q_init: np.ndarray, options: IKOptions =
     lam = options.damping
     it = 0
     for it in range(1, options.max_iterations + 1):
-        pin.forwardKinematics(model, data, q)
-        oMf = pin.updateFramePlacement(model, data, fid)
-        goal = _swing_target(oMf, target) if point_contact else target
-        fMt = oMf.actInv(goal)
-        err = pin.log6(fMt).vector[rows]
+        goal = target
+        if point_contact:
+            pin.forwardKinematics(model, data, q)
+            goal = _swing_target(pin.updateFramePlacement(model, data, fid), target)
+        err, J = ik_error(arm, q, goal)
+        err, J = err[rows], J[rows]
         if np.linalg.norm(err) < options.convergence:
             break
-        J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL)
-        J = (-pin.Jlog6(fMt.inverse()) @ J)[rows]
         if options.method is IKMethod.DLS:
             dq = _dls_step(arm, J, err, q, lam)
         else:

@@ -24,6 +24,7 @@ from stocs_pin.robot import (
     MappingOptions,
     base_from_xyz_yaw,
     dynamic_torques,
+    ik_error,
     map_to_robot,
     patch_frame,
     patch_wrench,
@@ -142,6 +143,23 @@ def test_ik_reaches_fk_targets_from_the_reference_with_restarts(panda):
         reached = panda.tool_placement(res.q)
         assert np.linalg.norm(reached.translation - target.translation) < 1e-6
         assert _rot_err(reached, target) < 1e-6
+
+
+def test_ik_error_jacobian_matches_finite_differences(panda):
+    rng = np.random.default_rng(7)
+    h = 1e-6
+    for _ in range(5):
+        q = panda.random_configuration(rng)
+        target = panda.tool_placement(panda.random_configuration(rng))
+        e, J = ik_error(panda, q, target)
+        fd = np.zeros_like(J)
+        for k in range(panda.model.nv):
+            dq = np.zeros(panda.model.nv)
+            dq[k] = h
+            ep = ik_error(panda, pin.integrate(panda.model, q, dq), target)[0]
+            em = ik_error(panda, pin.integrate(panda.model, q, -dq), target)[0]
+            fd[:, k] = (ep - em) / (2 * h)
+        assert np.max(np.abs(fd - J)) < 1e-6 * max(1.0, np.abs(J).max())
 
 
 def test_point_contact_ik_leaves_the_approach_rotation_free(panda):
