@@ -437,7 +437,8 @@ class MappingOptions:
         base_tolerance: the base link may sink this deep into its support, m (default 5 mm,
             a mesh standing on the table); deeper is bad input.
         limit_tolerance: a joint within this of a limit is reported *at the limit*, rad.
-        check_collisions: run the Coal checks (default True).
+        check_collisions: run the Coal checks (default True; False also skips the base
+            placement check).
     """
 
     ik: IKOptions = field(default_factory=IKOptions)
@@ -1098,7 +1099,8 @@ def _tool_offset(task, arm: Arm, options: MappingOptions) -> pin.SE3:
 
 
 class _Mapper:
-    """The parts of a mapping that do not depend on the base: targets, wrenches, scene."""
+    """The parts of a mapping that do not depend on the base: the pair check, the patch
+    frame, the tool targets and the collision scene; :meth:`map` does the rest per base."""
 
     def __init__(self, result, task, arm: Arm, options: MappingOptions):
         _check_pair(result, task)
@@ -1237,7 +1239,8 @@ def map_to_robot(result, task, arm: Arm, base: pin.SE3 | None = None,
     Parameters:
         result: a :class:`~stocs_pin.stocs.StocsResult` of ``task``.
         task: the :class:`~stocs_pin.tasks.Task` (its robot patch, environment parts, mesh;
-            its ``[arm]`` data gives the default ``patch_x`` and base).
+            its ``[arm]`` data gives the default ``patch_x``, tool offset, point-contact
+            mode and base).
         arm: the robot.
         base: ``oMbase``; None uses the task's ``[arm] base`` if it has one, else searches
             (:func:`search_base`).
