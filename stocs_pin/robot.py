@@ -149,7 +149,9 @@ class _RobotDefaults:
 #: Tool frames and locked joints of the robots we know. The Panda's fingers are locked
 #: closed (0 m): the closed fingertips form the pusher around ``panda_hand_tcp``.
 ROBOT_DEFAULTS = {
-    "panda": _RobotDefaults("panda_hand_tcp", (("panda_finger_joint1", 0.0), ("panda_finger_joint2", 0.0))),
+    "panda": _RobotDefaults(
+        "panda_hand_tcp", (("panda_finger_joint1", 0.0), ("panda_finger_joint2", 0.0))
+    ),
     "ur3": _RobotDefaults("tool0"),
     "ur5": _RobotDefaults("tool0"),
     "ur10": _RobotDefaults("tool0"),
@@ -180,18 +182,27 @@ class Arm:
         q_reference: the starting configuration of the IK (erd's ``q0`` or the neutral).
     """
 
-    def __init__(self, name: str, model: pin.Model, collision_model: pin.GeometryModel,
-                 visual_model: pin.GeometryModel, tool_frame: str,
-                 tool_offset: pin.SE3 | None = None, q_reference: np.ndarray | None = None,
-                 patch_frames: tuple[str, ...] | None = None):
+    def __init__(
+        self,
+        name: str,
+        model: pin.Model,
+        collision_model: pin.GeometryModel,
+        visual_model: pin.GeometryModel,
+        tool_frame: str,
+        tool_offset: pin.SE3 | None = None,
+        q_reference: np.ndarray | None = None,
+        patch_frames: tuple[str, ...] | None = None,
+    ):
         self.name = name
         self.model = model
         self.collision_model = collision_model
         self.visual_model = visual_model
         frames = [f.name for f in model.frames]
         if not model.existFrame(tool_frame):
-            raise ArmError(f"robot {name!r} has no frame {tool_frame!r}; closest frame names: "
-                           f"{_close(tool_frame, frames)}")
+            raise ArmError(
+                f"robot {name!r} has no frame {tool_frame!r}; closest frame names: "
+                f"{_close(tool_frame, frames)}"
+            )
         self.tool_frame = tool_frame
         self.tool_frame_id = model.getFrameId(tool_frame)
         if tool_offset is not None and not isinstance(tool_offset, pin.SE3):
@@ -208,12 +219,16 @@ class Arm:
                 if body in seen or body == 0:
                     body = self.tool_frame_id
                     break
-            patch_ids = {i for i, f in enumerate(model.frames) if i >= body and f.parentJoint == tool_joint}
+            patch_ids = {
+                i for i, f in enumerate(model.frames) if i >= body and f.parentJoint == tool_joint
+            }
         else:
             for fname in patch_frames:
                 if not model.existFrame(fname):
-                    raise ArmError(f"robot {name!r} has no frame {fname!r} (patch_frames); closest "
-                                   f"frame names: {_close(fname, frames)}")
+                    raise ArmError(
+                        f"robot {name!r} has no frame {fname!r} (patch_frames); closest "
+                        f"frame names: {_close(fname, frames)}"
+                    )
             patch_ids = {model.getFrameId(f) for f in patch_frames}
         self.patch_frames = tuple(model.frames[i].name for i in sorted(patch_ids))
         self.patch_geometry = tuple(i for i, g in enumerate(geoms) if g.parentFrame in patch_ids)
@@ -236,9 +251,16 @@ class Arm:
 
     # ------------------------------------------------------------------ loading
     @classmethod
-    def load(cls, robot: str = "panda", *, tool_frame: str | None = None,
-             tool_offset: pin.SE3 | None = None, package_dirs=(), locked_joints=None,
-             patch_frames: tuple[str, ...] | None = None) -> Arm:
+    def load(
+        cls,
+        robot: str = "panda",
+        *,
+        tool_frame: str | None = None,
+        tool_offset: pin.SE3 | None = None,
+        package_dirs=(),
+        locked_joints=None,
+        patch_frames: tuple[str, ...] | None = None,
+    ) -> Arm:
         """Load an example-robot-data robot by name, or a URDF file with its package dirs.
 
         Parameters:
@@ -260,25 +282,35 @@ class Arm:
             dirs = [str(Path(d).expanduser()) for d in package_dirs] or [str(path.parent)]
             try:
                 model = pin.buildModelFromUrdf(str(path))
-                collision = pin.buildGeomFromUrdf(model, str(path), pin.GeometryType.COLLISION, package_dirs=dirs)
-                visual = pin.buildGeomFromUrdf(model, str(path), pin.GeometryType.VISUAL, package_dirs=dirs)
+                collision = pin.buildGeomFromUrdf(
+                    model, str(path), pin.GeometryType.COLLISION, package_dirs=dirs
+                )
+                visual = pin.buildGeomFromUrdf(
+                    model, str(path), pin.GeometryType.VISUAL, package_dirs=dirs
+                )
             except (ValueError, RuntimeError, OSError) as exc:
-                raise ArmError(f"URDF {str(path)!r} does not load ({exc}); package dirs {dirs}") from None
+                raise ArmError(
+                    f"URDF {str(path)!r} does not load ({exc}); package dirs {dirs}"
+                ) from None
             name, q_ref = path.stem, None
         else:
             import example_robot_data as erd
 
             names = list(erd.robots_loader.ROBOTS)
             if robot not in names:
-                raise ArmError(f"unknown robot {robot!r}: not an example-robot-data name nor a "
-                               f".urdf path; closest names: {_close(robot, names)}")
+                raise ArmError(
+                    f"unknown robot {robot!r}: not an example-robot-data name nor a "
+                    f".urdf path; closest names: {_close(robot, names)}"
+                )
             wrapper = erd.load(robot)
             model, collision, visual = wrapper.model, wrapper.collision_model, wrapper.visual_model
             name, q_ref = robot, np.array(wrapper.q0)
         if tool_frame is None:
             if defaults is None:
-                raise ArmError(f"robot {name!r} has no default tool frame; pass tool_frame "
-                               f"(frames: {_close('tool', [f.name for f in model.frames], 8)})")
+                raise ArmError(
+                    f"robot {name!r} has no default tool frame; pass tool_frame "
+                    f"(frames: {_close('tool', [f.name for f in model.frames], 8)})"
+                )
             tool_frame = defaults.tool_frame
         if locked_joints is None:
             locked_joints = dict(defaults.locked_joints) if defaults else {}
@@ -286,15 +318,19 @@ class Arm:
             ids, q_lock = [], pin.neutral(model) if q_ref is None else q_ref.copy()
             for jname, value in dict(locked_joints).items():
                 if not model.existJointName(jname):
-                    raise ArmError(f"robot {name!r} has no joint {jname!r} to lock; closest: "
-                                   f"{_close(jname, list(model.names))}")
+                    raise ArmError(
+                        f"robot {name!r} has no joint {jname!r} to lock; closest: "
+                        f"{_close(jname, list(model.names))}"
+                    )
                 jid = model.getJointId(jname)
                 ids.append(jid)
                 q_lock[model.idx_qs[jid]] = value
             keep_q = np.ones(model.nq, dtype=bool)
             for jid in ids:
                 keep_q[model.idx_qs[jid] : model.idx_qs[jid] + model.nqs[jid]] = False
-            model, (collision, visual) = pin.buildReducedModel(model, [collision, visual], ids, q_lock)
+            model, (collision, visual) = pin.buildReducedModel(
+                model, [collision, visual], ids, q_lock
+            )
             q_ref = None if q_ref is None else q_ref[keep_q]
         return cls(name, model, collision, visual, tool_frame, tool_offset, q_ref, patch_frames)
 
@@ -334,7 +370,9 @@ class Arm:
         return self._reach
 
     # ------------------------------------------------------------------ viewers
-    def placed_models(self, base: pin.SE3) -> tuple[pin.Model, pin.GeometryModel, pin.GeometryModel]:
+    def placed_models(
+        self, base: pin.SE3
+    ) -> tuple[pin.Model, pin.GeometryModel, pin.GeometryModel]:
         """Copies of (model, visual_model, collision_model) with ``base`` baked in: their
         universe frame is the world, so ``q`` can be drawn directly."""
         model = pin.Model(self.model)
@@ -407,12 +445,20 @@ class IKOptions:
     def __post_init__(self):
         if not isinstance(self.method, IKMethod):
             object.__setattr__(self, "method", IKMethod(self.method))
-        for name in ("damping", "max_step", "convergence", "position_tolerance", "rotation_tolerance"):
+        for name in (
+            "damping",
+            "max_step",
+            "convergence",
+            "position_tolerance",
+            "rotation_tolerance",
+        ):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"IKOptions.{name} must be > 0, got {value!r}")
         if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
-            raise ValueError(f"IKOptions.max_iterations must be an integer >= 1, got {self.max_iterations!r}")
+            raise ValueError(
+                f"IKOptions.max_iterations must be an integer >= 1, got {self.max_iterations!r}"
+            )
         if int(self.restarts) != self.restarts or self.restarts < 0:
             raise ValueError(f"IKOptions.restarts must be an integer >= 0, got {self.restarts!r}")
 
@@ -458,10 +504,14 @@ class MappingOptions:
         if self.patch_x is not None:
             v = np.asarray(self.patch_x, dtype=float)
             if v.shape != (3,) or not np.all(np.isfinite(v)) or np.linalg.norm(v) < 1e-9:
-                raise ValueError(f"MappingOptions.patch_x must be a non-zero 3-vector, got {self.patch_x!r}")
+                raise ValueError(
+                    f"MappingOptions.patch_x must be a non-zero 3-vector, got {self.patch_x!r}"
+                )
             object.__setattr__(self, "patch_x", tuple(float(x) for x in v))
         if self.tool_offset is not None and not isinstance(self.tool_offset, pin.SE3):
-            raise TypeError(f"MappingOptions.tool_offset must be a pin.SE3, got {type(self.tool_offset).__name__}")
+            raise TypeError(
+                f"MappingOptions.tool_offset must be a pin.SE3, got {type(self.tool_offset).__name__}"
+            )
         if self.q0 is not None:
             object.__setattr__(self, "q0", tuple(float(x) for x in np.ravel(self.q0)))
         for name in ("collision_margin", "base_tolerance", "limit_tolerance"):
@@ -502,11 +552,15 @@ class BaseSearchOptions:
     def __post_init__(self):
         radii = tuple(float(r) for r in self.radii)
         if not radii or not all(np.isfinite(r) and r > 0 for r in radii):
-            raise ValueError(f"BaseSearchOptions.radii must be positive lengths, got {self.radii!r}")
+            raise ValueError(
+                f"BaseSearchOptions.radii must be positive lengths, got {self.radii!r}"
+            )
         object.__setattr__(self, "radii", radii)
         yaws = tuple(float(y) for y in self.yaw_offsets)
         if not yaws or not all(np.isfinite(y) for y in yaws):
-            raise ValueError(f"BaseSearchOptions.yaw_offsets must be finite angles, got {self.yaw_offsets!r}")
+            raise ValueError(
+                f"BaseSearchOptions.yaw_offsets must be finite angles, got {self.yaw_offsets!r}"
+            )
         object.__setattr__(self, "yaw_offsets", yaws)
         for name in ("n_angles", "max_candidates", "enough_feasible"):
             value = getattr(self, name)
@@ -537,8 +591,10 @@ def patch_frame(points: np.ndarray, normals: np.ndarray, patch_x=None) -> pin.SE
         x = np.asarray(patch_x, dtype=float)
     x = x - (x @ z) * z
     if np.linalg.norm(x) < 1e-6:
-        raise ArmError(f"patch_x {np.round(patch_x, 6).tolist()} is parallel to the approach axis "
-                       f"{np.round(z, 6).tolist()}")
+        raise ArmError(
+            f"patch_x {np.round(patch_x, 6).tolist()} is parallel to the approach axis "
+            f"{np.round(z, 6).tolist()}"
+        )
     x = x / np.linalg.norm(x)
     return pin.SE3(np.column_stack([x, np.cross(z, x), z]), points.mean(axis=0))
 
@@ -592,8 +648,13 @@ def ik_error(arm: Arm, q: np.ndarray, target: pin.SE3) -> tuple[np.ndarray, np.n
     return pin.log6(fMt).vector, -pin.Jlog6(fMt.inverse()) @ J
 
 
-def solve_ik(arm: Arm, target: pin.SE3, q_init: np.ndarray, options: IKOptions = IKOptions(),
-             point_contact: bool = False) -> IKResult:
+def solve_ik(
+    arm: Arm,
+    target: pin.SE3,
+    q_init: np.ndarray,
+    options: IKOptions = IKOptions(),
+    point_contact: bool = False,
+) -> IKResult:
     """Gauss-Newton IK of ``arm``'s tool frame onto ``target`` (base frame) from ``q_init``.
 
     The error is ``e = log6(toolMtarget)`` in the LOCAL tool frame, its Jacobian
@@ -667,7 +728,11 @@ def _solve_with_restarts(arm, target, q_start, options: IKOptions, point_contact
     restarted = False
     for _ in range(options.restarts if not best.reached else 0):
         trial = solve_ik(arm, target, arm.random_configuration(rng), options, point_contact)
-        if trial.reached or trial.position_error + trial.rotation_error < best.position_error + best.rotation_error:
+        if (
+            trial.reached
+            or trial.position_error + trial.rotation_error
+            < best.position_error + best.rotation_error
+        ):
             best, restarted = trial, True
         if best.reached:
             break
@@ -696,7 +761,9 @@ def static_torques(arm: Arm, q: np.ndarray, wrench: np.ndarray) -> np.ndarray:
     return g + J.T @ wrench
 
 
-def dynamic_torques(arm: Arm, q: np.ndarray, v: np.ndarray, a: np.ndarray, wrench: np.ndarray) -> np.ndarray:
+def dynamic_torques(
+    arm: Arm, q: np.ndarray, v: np.ndarray, a: np.ndarray, wrench: np.ndarray
+) -> np.ndarray:
     """``pin.rnea(q, v, a, fext)`` with ``fext = -W`` (the object's push on the arm) on the
     tool's parent joint, in that joint's LOCAL frame; ``W`` as in :func:`static_torques`."""
     model, data = arm.model, arm.data
@@ -721,7 +788,9 @@ def _coal_shape(part):
     if isinstance(sdf, HalfSpace):
         return coal.Halfspace(np.asarray(sdf.normal, float), float(sdf.offset)), pin.SE3.Identity()
     if isinstance(sdf, Box):
-        return coal.Box(*(2.0 * np.asarray(sdf.half_extents))), pin.SE3(sdf.rotation, sdf.translation)
+        return coal.Box(*(2.0 * np.asarray(sdf.half_extents))), pin.SE3(
+            sdf.rotation, sdf.translation
+        )
     if isinstance(sdf, Sphere):
         return coal.Sphere(sdf.radius), pin.SE3(np.eye(3), sdf.center)
     if isinstance(sdf, Capsule):
@@ -797,7 +866,9 @@ class CollisionScene:
             self.env_world.append(oMpart)
         self.object_id = None
         if object_mesh is not None:
-            obj = pin.GeometryObject("object", 0, 0, pin.SE3.Identity(), _bvh(object_mesh.vertices, object_mesh.faces))
+            obj = pin.GeometryObject(
+                "object", 0, 0, pin.SE3.Identity(), _bvh(object_mesh.vertices, object_mesh.faces)
+            )
             self.object_id = gm.addGeometryObject(obj)
         patch, base = set(arm.patch_geometry), set(arm.base_geometry)
         self.base_pairs = []
@@ -829,23 +900,42 @@ class CollisionScene:
         """Deepest penetration (m, >= 0) of the base link into the environment and the part."""
         worst, where = 0.0, ""
         data = self.arm.model.createData()
-        pin.updateGeometryPlacements(self.arm.model, data, self.geom_model, self.geom_data, self.arm.q_reference)
+        pin.updateGeometryPlacements(
+            self.arm.model, data, self.geom_model, self.geom_data, self.arm.q_reference
+        )
         for i, e in self.base_pairs:
             go_i, go_e = self.geom_model.geometryObjects[i], self.geom_model.geometryObjects[e]
             res = coal.DistanceResult()
-            d = coal.distance(go_i.geometry, _transform(self.geom_data.oMg[i]), go_e.geometry,
-                              _transform(self.geom_data.oMg[e]), coal.DistanceRequest(), res)
+            d = coal.distance(
+                go_i.geometry,
+                _transform(self.geom_data.oMg[i]),
+                go_e.geometry,
+                _transform(self.geom_data.oMg[e]),
+                coal.DistanceRequest(),
+                res,
+            )
             req, cres = coal.CollisionRequest(), coal.CollisionResult()
-            hit = coal.collide(go_i.geometry, _transform(self.geom_data.oMg[i]), go_e.geometry,
-                               _transform(self.geom_data.oMg[e]), req, cres)
+            hit = coal.collide(
+                go_i.geometry,
+                _transform(self.geom_data.oMg[i]),
+                go_e.geometry,
+                _transform(self.geom_data.oMg[e]),
+                req,
+                cres,
+            )
             depth = max(-d, 0.0)
             if hit and cres.numContacts():
-                depth = max(depth, max(cres.getContact(c).penetration_depth for c in range(cres.numContacts())))
+                depth = max(
+                    depth,
+                    max(cres.getContact(c).penetration_depth for c in range(cres.numContacts())),
+                )
             if depth > worst:
                 worst, where = depth, go_e.name
         return worst, where
 
-    def check(self, q: np.ndarray, oMb: pin.SE3 | None = None, margin: float = 0.0) -> CollisionReport:
+    def check(
+        self, q: np.ndarray, oMb: pin.SE3 | None = None, margin: float = 0.0
+    ) -> CollisionReport:
         """Distances and collisions at configuration ``q`` with the object at ``oMb``."""
         gm, gd, model = self.geom_model, self.geom_data, self.arm.model
         if self.object_id is not None and oMb is not None:
@@ -858,7 +948,9 @@ class CollisionScene:
             if res.isCollision():
                 dist[k] = pin.computeDistance(gm, gd, k).min_distance
         hit = np.flatnonzero(dist <= margin)
-        colliding = tuple((self._names[pairs[int(i)].first], self._names[pairs[int(i)].second]) for i in hit)
+        colliding = tuple(
+            (self._names[pairs[int(i)].first], self._names[pairs[int(i)].second]) for i in hit
+        )
         if len(pairs) and np.isfinite(dist).any():
             k = int(np.argmin(dist))
             closest = (self._names[pairs[k].first], self._names[pairs[k].second])
@@ -914,13 +1006,20 @@ class StepReport:
 
     @property
     def ok(self) -> bool:
-        return (self.reached and self.within_joint_limits and self.velocity_ratio <= 1.0
-                and self.torque_ratio <= 1.0 and not self.colliding)
+        return (
+            self.reached
+            and self.within_joint_limits
+            and self.velocity_ratio <= 1.0
+            and self.torque_ratio <= 1.0
+            and not self.colliding
+        )
 
     def problems(self) -> list[str]:
         out = []
         if not self.reached:
-            out.append(f"unreachable (residual {self.position_error:.2e} m, {self.rotation_error:.2e} rad)")
+            out.append(
+                f"unreachable (residual {self.position_error:.2e} m, {self.rotation_error:.2e} rad)"
+            )
         if self.joints_at_limit:
             out.append(f"at joint limit: {', '.join(self.joints_at_limit)}")
         if self.velocity_ratio > 1.0:
@@ -928,8 +1027,11 @@ class StepReport:
         if self.torque_ratio > 1.0:
             out.append(f"{self.torque_joint} torque {self.torque_ratio:.2f}x its limit")
         if self.colliding:
-            out.append("collision " + ", ".join(f"{a}/{b}" for a, b in self.colliding[:3])
-                       + (" ..." if len(self.colliding) > 3 else ""))
+            out.append(
+                "collision "
+                + ", ".join(f"{a}/{b}" for a, b in self.colliding[:3])
+                + (" ..." if len(self.colliding) > 3 else "")
+            )
         return out
 
 
@@ -980,7 +1082,11 @@ class ArmPlan:
         1) over the steps (a reached step's IK residual is not part of it)."""
         values = []
         for s in self.steps:
-            values += [1.0 - s.torque_ratio, 1.0 - s.velocity_ratio, min(s.min_distance / 0.05, 1.0)]
+            values += [
+                1.0 - s.torque_ratio,
+                1.0 - s.velocity_ratio,
+                min(s.min_distance / 0.05, 1.0),
+            ]
         return float(min(values))
 
     @property
@@ -989,12 +1095,15 @@ class ArmPlan:
 
     def table(self) -> list[str]:
         """One line per step: reached, residual, velocity and torque ratios, clearance."""
-        lines = ["step  reached  pos err (m)  rot err (rad)  |qd|/lim  |tau|/lim (joint)          clearance (m)  problems"]
+        lines = [
+            "step  reached  pos err (m)  rot err (rad)  |qd|/lim  |tau|/lim (joint)          clearance (m)  problems"
+        ]
         for s in self.steps:
             lines.append(
                 f"{s.step:4d}  {'yes' if s.reached else 'NO':7s}  {s.position_error:11.2e}  {s.rotation_error:13.2e}"
                 f"  {s.velocity_ratio:8.3f}  {s.torque_ratio:6.3f} ({s.torque_joint:16s})  {s.min_distance:13.4f}"
-                f"  {'; '.join(s.problems()) or '-'}")
+                f"  {'; '.join(s.problems()) or '-'}"
+            )
         return lines
 
     def summary(self) -> dict:
@@ -1020,8 +1129,13 @@ class ArmPlan:
         base = Path(path)
         if base.suffix in (".npz", ".json"):
             base = base.with_suffix("")
-        arrays = {"q": self.q, "tau": self.tau, "targets": self.targets, "wrenches": self.wrenches,
-                  "base": self.base_array}
+        arrays = {
+            "q": self.q,
+            "tau": self.tau,
+            "targets": self.targets,
+            "wrenches": self.wrenches,
+            "base": self.base_array,
+        }
         if self.tau_dynamic is not None:
             arrays["tau_dynamic"] = self.tau_dynamic
         npz_path, json_path = base.with_suffix(".npz"), base.with_suffix(".json")
@@ -1043,7 +1157,9 @@ class ArmPlan:
         except json.JSONDecodeError as exc:
             raise ValueError(f"{json_path}: not valid JSON ({exc})") from None
         if summary.get("format") != ARM_PLAN_FORMAT:
-            raise ValueError(f"{json_path}: key 'format' must be {ARM_PLAN_FORMAT!r}, got {summary.get('format')!r}")
+            raise ValueError(
+                f"{json_path}: key 'format' must be {ARM_PLAN_FORMAT!r}, got {summary.get('format')!r}"
+            )
         with np.load(npz_path, allow_pickle=False) as data:
             d = {k: data[k] for k in data.files}
         steps = []
@@ -1053,11 +1169,20 @@ class ArmPlan:
             s["closest_pair"] = tuple(s["closest_pair"])
             s["colliding"] = tuple(tuple(p) for p in s["colliding"])
             steps.append(StepReport(**s))
-        return cls(robot=summary["robot"], tool_frame=summary["tool_frame"],
-                   base=pin.XYZQUATToSE3(d["base"]), q=d["q"], tau=d["tau"],
-                   tau_dynamic=d.get("tau_dynamic"), targets=d["targets"], wrenches=d["wrenches"],
-                   steps=steps, dt=float(summary["dt"]), point_contact=bool(summary["point_contact"]),
-                   message=summary["message"])
+        return cls(
+            robot=summary["robot"],
+            tool_frame=summary["tool_frame"],
+            base=pin.XYZQUATToSE3(d["base"]),
+            q=d["q"],
+            tau=d["tau"],
+            tau_dynamic=d.get("tau_dynamic"),
+            targets=d["targets"],
+            wrenches=d["wrenches"],
+            steps=steps,
+            dt=float(summary["dt"]),
+            point_contact=bool(summary["point_contact"]),
+            message=summary["message"],
+        )
 
 
 # =========================================================================== mapping
@@ -1067,19 +1192,28 @@ def _check_pair(result, task) -> None:
     name = getattr(task, "name", "task")
     if pb.robot is None:
         raise ArmError(f"task {name!r} has no [robot] contact: nothing for an arm to do")
-    T, n_r = result.pose_array.shape[0], result.robot_forces.shape[1] if result.robot_forces.ndim == 3 else 0
+    T, n_r = (
+        result.pose_array.shape[0],
+        result.robot_forces.shape[1] if result.robot_forces.ndim == 3 else 0,
+    )
     if T != pb.n_steps:
-        raise ArmError(f"result has {T} steps but task {name!r} has n_steps = {pb.n_steps}: "
-                       f"they do not belong together")
+        raise ArmError(
+            f"result has {T} steps but task {name!r} has n_steps = {pb.n_steps}: "
+            f"they do not belong together"
+        )
     if n_r != pb.n_robot or result.robot_points.shape != (T, pb.n_robot, 3):
-        raise ArmError(f"result has {n_r} robot contacts but task {name!r} has {pb.n_robot}: "
-                       f"they do not belong together")
+        raise ArmError(
+            f"result has {n_r} robot contacts but task {name!r} has {pb.n_robot}: "
+            f"they do not belong together"
+        )
     poses = result.poses
     expected = np.stack([pb.robot.points @ M.rotation.T + M.translation for M in poses])
     gap = float(np.max(np.linalg.norm(expected - result.robot_points, axis=-1)))
     if gap > 1e-6:
-        raise ArmError(f"the result's robot contact points lie {gap:.3g} m from task {name!r}'s "
-                       f"[robot] points at the result's poses: they do not belong together")
+        raise ArmError(
+            f"the result's robot contact points lie {gap:.3g} m from task {name!r}'s "
+            f"[robot] points at the result's poses: they do not belong together"
+        )
 
 
 def _patch_x(task, options: MappingOptions):
@@ -1111,13 +1245,22 @@ class _Mapper:
         self.bMpatch = patch_frame(pb.robot.points, pb.robot.normals, _patch_x(task, options))
         self.patchMtool = _tool_offset(task, arm, options)
         arm_data = getattr(task, "arm", None)
-        self.point_contact = bool(options.point_contact if options.point_contact is not None
-                                  else arm_data is not None and arm_data.point_contact)
+        self.point_contact = bool(
+            options.point_contact
+            if options.point_contact is not None
+            else arm_data is not None and arm_data.point_contact
+        )
         self.oMtargets = tool_targets(self.poses, self.bMpatch, self.patchMtool)
-        self.scene = CollisionScene(arm, task.environment_parts, task.mesh) if options.check_collisions else None
+        self.scene = (
+            CollisionScene(arm, task.environment_parts, task.mesh)
+            if options.check_collisions
+            else None
+        )
         q0 = arm.q_reference if options.q0 is None else np.asarray(options.q0, float)
         if q0.shape != (arm.model.nq,):
-            raise ArmError(f"q0 must have nq = {arm.model.nq} entries for robot {arm.name!r}, got {q0.shape[0]}")
+            raise ArmError(
+                f"q0 must have nq = {arm.model.nq} entries for robot {arm.name!r}, got {q0.shape[0]}"
+            )
         self.q0 = q0
 
     def base_error(self, base: pin.SE3) -> str | None:
@@ -1127,9 +1270,11 @@ class _Mapper:
         self.scene.set_base(base)
         depth, part = self.scene.base_penetration()
         if depth > self.options.base_tolerance:
-            return (f"base at {np.round(base.translation, 4).tolist()} lies inside the environment: "
-                    f"its link penetrates {part} by {depth * 1e3:.1f} mm (allowed "
-                    f"{self.options.base_tolerance * 1e3:g} mm, MappingOptions.base_tolerance)")
+            return (
+                f"base at {np.round(base.translation, 4).tolist()} lies inside the environment: "
+                f"its link penetrates {part} by {depth * 1e3:.1f} mm (allowed "
+                f"{self.options.base_tolerance * 1e3:g} mm, MappingOptions.base_tolerance)"
+            )
         return None
 
     def map(self, base: pin.SE3, fail_fast: bool = False) -> ArmPlan | None:
@@ -1145,9 +1290,13 @@ class _Mapper:
         qs, iks = [], []
         q_prev = self.q0
         for t, oMtool in enumerate(self.oMtargets):
-            ik, restarted = _solve_with_restarts(arm, base.actInv(oMtool), q_prev, opts.ik, self.point_contact, rng)
+            ik, restarted = _solve_with_restarts(
+                arm, base.actInv(oMtool), q_prev, opts.ik, self.point_contact, rng
+            )
             if fail_fast:
-                too_fast = t > 0 and np.any(np.abs(pin.difference(model, q_prev, ik.q)) / self.dt > model.velocityLimit)
+                too_fast = t > 0 and np.any(
+                    np.abs(pin.difference(model, q_prev, ik.q)) / self.dt > model.velocityLimit
+                )
                 if not ik.reached or too_fast or arm.joints_at_limit(ik.q, opts.limit_tolerance):
                     self.good_steps = t
                     return None
@@ -1186,7 +1335,11 @@ class _Mapper:
         steps = []
         for t in range(T):
             ik, restarted = iks[t]
-            torque = np.abs(tau[t]) if tau_dyn is None else np.maximum(np.abs(tau[t]), np.abs(tau_dyn[t]))
+            torque = (
+                np.abs(tau[t])
+                if tau_dyn is None
+                else np.maximum(np.abs(tau[t]), np.abs(tau_dyn[t]))
+            )
             t_ratio = torque / effort
             v_ratio = np.abs(dq[t]) / vlim
             it, iv = int(np.argmax(t_ratio)), int(np.argmax(v_ratio))
@@ -1195,17 +1348,39 @@ class _Mapper:
                 col = self.scene.check(q[t], self.poses[t], opts.collision_margin)
             else:
                 col = CollisionReport(math.inf, ("", ""), (), np.zeros(0))
-            steps.append(StepReport(
-                step=t, reached=ik.reached, position_error=ik.position_error,
-                rotation_error=ik.rotation_error, iterations=ik.iterations, restarted=restarted,
-                joints_at_limit=arm.joints_at_limit(q[t], opts.limit_tolerance),
-                velocity_ratio=float(v_ratio[iv]), velocity_joint=names[iv],
-                torque_ratio=float(t_ratio[it]), torque_joint=names[it],
-                torque_margin=float(effort[im] - torque[im]), torque_margin_joint=names[im],
-                min_distance=col.min_distance, closest_pair=col.closest_pair, colliding=col.colliding))
-        plan = ArmPlan(robot=arm.name, tool_frame=arm.tool_frame, base=pin.SE3(base), q=q, tau=tau,
-                       tau_dynamic=tau_dyn, targets=np.array([pin.SE3ToXYZQUAT(M) for M in self.oMtargets]),
-                       wrenches=wrenches, steps=steps, dt=self.dt, point_contact=self.point_contact)
+            steps.append(
+                StepReport(
+                    step=t,
+                    reached=ik.reached,
+                    position_error=ik.position_error,
+                    rotation_error=ik.rotation_error,
+                    iterations=ik.iterations,
+                    restarted=restarted,
+                    joints_at_limit=arm.joints_at_limit(q[t], opts.limit_tolerance),
+                    velocity_ratio=float(v_ratio[iv]),
+                    velocity_joint=names[iv],
+                    torque_ratio=float(t_ratio[it]),
+                    torque_joint=names[it],
+                    torque_margin=float(effort[im] - torque[im]),
+                    torque_margin_joint=names[im],
+                    min_distance=col.min_distance,
+                    closest_pair=col.closest_pair,
+                    colliding=col.colliding,
+                )
+            )
+        plan = ArmPlan(
+            robot=arm.name,
+            tool_frame=arm.tool_frame,
+            base=pin.SE3(base),
+            q=q,
+            tau=tau,
+            tau_dynamic=tau_dyn,
+            targets=np.array([pin.SE3ToXYZQUAT(M) for M in self.oMtargets]),
+            wrenches=wrenches,
+            steps=steps,
+            dt=self.dt,
+            point_contact=self.point_contact,
+        )
         plan.message = _plan_message(plan)
         return plan
 
@@ -1225,15 +1400,22 @@ def _plan_message(plan: ArmPlan) -> str:
     bad = [s for s in plan.steps if not s.ok]
     if not bad:
         margin, step, joint = plan.worst_torque_margin
-        return (f"executable: all {len(plan.steps)} steps reached within joint, velocity and torque "
-                f"limits without collision (worst torque margin {margin:.2f} N m, {joint} at step {step})")
+        return (
+            f"executable: all {len(plan.steps)} steps reached within joint, velocity and torque "
+            f"limits without collision (worst torque margin {margin:.2f} N m, {joint} at step {step})"
+        )
     first = bad[0]
     return f"NOT executable: {len(bad)} of {len(plan.steps)} steps fail; step {first.step}: {'; '.join(first.problems())}"
 
 
-def map_to_robot(result, task, arm: Arm, base: pin.SE3 | None = None,
-                 options: MappingOptions = MappingOptions(),
-                 search: BaseSearchOptions = BaseSearchOptions()) -> ArmPlan:
+def map_to_robot(
+    result,
+    task,
+    arm: Arm,
+    base: pin.SE3 | None = None,
+    options: MappingOptions = MappingOptions(),
+    search: BaseSearchOptions = BaseSearchOptions(),
+) -> ArmPlan:
     """Map a STOCS result of ``task`` onto ``arm``.
 
     Parameters:
@@ -1261,8 +1443,13 @@ def map_to_robot(result, task, arm: Arm, base: pin.SE3 | None = None,
     return mapper.map(base)
 
 
-def search_base(result, task, arm: Arm, options: MappingOptions = MappingOptions(),
-                search: BaseSearchOptions = BaseSearchOptions()) -> tuple[ArmPlan, dict]:
+def search_base(
+    result,
+    task,
+    arm: Arm,
+    options: MappingOptions = MappingOptions(),
+    search: BaseSearchOptions = BaseSearchOptions(),
+) -> tuple[ArmPlan, dict]:
     """Search a base placement (:class:`BaseSearchOptions` documents the grid).
 
     Returns the plan of the feasible placement with the largest :attr:`ArmPlan.margin`, or,
@@ -1304,27 +1491,40 @@ def _search(mapper: _Mapper, search: BaseSearchOptions) -> tuple[ArmPlan, dict]:
         good = mapper.good_steps if plan is None else sum(s.ok for s in plan.steps)
         if good > best_good:
             best_bad, best_good = base, good
-    stats = {"candidates": len(candidates), "reachable": len(reachable), "mapped": tried,
-             "feasible": len(feasible), "time": time.perf_counter() - t0}
+    stats = {
+        "candidates": len(candidates),
+        "reachable": len(reachable),
+        "mapped": tried,
+        "feasible": len(feasible),
+        "time": time.perf_counter() - t0,
+    }
     if feasible:
         plan = max(feasible, key=lambda p: p.margin)
-        plan.message = (f"{plan.message}; base found by search ({len(feasible)} feasible of {tried} "
-                        f"mapped, {len(reachable)} within reach {reach:.2f} m of {len(candidates)} "
-                        f"candidates), margin {plan.margin:.3f}")
+        plan.message = (
+            f"{plan.message}; base found by search ({len(feasible)} feasible of {tried} "
+            f"mapped, {len(reachable)} within reach {reach:.2f} m of {len(candidates)} "
+            f"candidates), margin {plan.margin:.3f}"
+        )
         return plan, stats
     if best_bad is None:
-        raise ArmError(f"base search: no candidate placement within the arm's reach ({reach:.2f} m) "
-                       f"of every target and outside the environment ({len(candidates)} candidates, "
-                       f"radii {list(search.radii)} m around {np.round(centre, 3).tolist()})")
+        raise ArmError(
+            f"base search: no candidate placement within the arm's reach ({reach:.2f} m) "
+            f"of every target and outside the environment ({len(candidates)} candidates, "
+            f"radii {list(search.radii)} m around {np.round(centre, 3).tolist()})"
+        )
     best_bad = mapper.map(best_bad)  # the full report of the best infeasible placement
-    best_bad.message = (f"NO feasible base found ({tried} placements mapped of {len(reachable)} within "
-                        f"reach); best has {sum(s.ok for s in best_bad.steps)}/{len(best_bad.steps)} good "
-                        f"steps: {best_bad.message}")
+    best_bad.message = (
+        f"NO feasible base found ({tried} placements mapped of {len(reachable)} within "
+        f"reach); best has {sum(s.ok for s in best_bad.steps)}/{len(best_bad.steps)} good "
+        f"steps: {best_bad.message}"
+    )
     return best_bad, stats
 
 
 # =========================================================================== re-planning
-def robot_force_limit(plan: ArmPlan, result, task, arm: Arm, safety: float = 0.9) -> tuple[np.ndarray, str]:
+def robot_force_limit(
+    plan: ArmPlan, result, task, arm: Arm, safety: float = 0.9
+) -> tuple[np.ndarray, str]:
     """Per-step bound ``c_t`` on every robot force component that keeps the torques of
     ``plan``'s joint path (the mapping of ``result``) inside the effort limits.
 
@@ -1346,7 +1546,9 @@ def robot_force_limit(plan: ArmPlan, result, task, arm: Arm, safety: float = 0.9
     base = plan.base
     R_base = base.rotation
     k, mu = pb.friction_edges, pb.robot.friction
-    dirs_b = np.concatenate([pb.robot.normals[:, None, :], pyramid_edges(pb.robot.normals, k)], axis=1)
+    dirs_b = np.concatenate(
+        [pb.robot.normals[:, None, :], pyramid_edges(pb.robot.normals, k)], axis=1
+    )
     effort = model.effortLimit
     limits = np.zeros(len(plan.q))
     reason = ""
@@ -1357,13 +1559,17 @@ def robot_force_limit(plan: ArmPlan, result, task, arm: Arm, safety: float = 0.9
         J = pin.computeFrameJacobian(model, data, q, arm.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)
         origin = arm.tool_placement(q).translation
         moments = np.cross((pts_b - origin)[:, None, :], dirs)  # (n_r, k+1, 3)
-        per_dir = np.abs(np.einsum("vi,nki->nkv", J[:3].T, dirs) + np.einsum("vi,nki->nkv", J[3:].T, moments))
+        per_dir = np.abs(
+            np.einsum("vi,nki->nkv", J[:3].T, dirs) + np.einsum("vi,nki->nkv", J[3:].T, moments)
+        )
         s = (per_dir[:, 0, :] + mu * per_dir[:, 1:, :].max(axis=1)).sum(axis=0)  # (nv,)
         room = effort - np.abs(g)
         if np.any(room <= 0):
             j = int(np.argmin(room))
-            reason = (f"gravity alone needs {abs(g[j]):.2f} N m at {model.names[int(arm._joint_of_v[j])]} "
-                      f"(step {t}), more than its effort limit {model.effortLimit[j]:.2f} N m")
+            reason = (
+                f"gravity alone needs {abs(g[j]):.2f} N m at {model.names[int(arm._joint_of_v[j])]} "
+                f"(step {t}), more than its effort limit {model.effortLimit[j]:.2f} N m"
+            )
             limits[t] = 0.0
             continue
         with np.errstate(divide="ignore"):
@@ -1390,8 +1596,16 @@ class ReplanResult:
     message: str
 
 
-def replan_for_robot(result, task, arm: Arm, base: pin.SE3, options: MappingOptions = MappingOptions(),
-                     stocs_options=None, max_rounds: int = 4, safety: float = 0.9) -> ReplanResult:
+def replan_for_robot(
+    result,
+    task,
+    arm: Arm,
+    base: pin.SE3,
+    options: MappingOptions = MappingOptions(),
+    stocs_options=None,
+    max_rounds: int = 4,
+    safety: float = 0.9,
+) -> ReplanResult:
     """Map ``result``; while the torques exceed the effort limits, bound the robot's force
     by :func:`robot_force_limit` along the current joint path (never loosening a previous
     round's bound), solve STOCS again with ``TrajectoryProblem.robot_force_limit`` and map
@@ -1414,14 +1628,30 @@ def replan_for_robot(result, task, arm: Arm, base: pin.SE3, options: MappingOpti
         torque_bad = [s for s in plan.steps if s.torque_ratio > 1.0]
         other_bad = [s for s in plan.steps if not s.ok and s.torque_ratio <= 1.0]
         if plan.ok:
-            msg = (f"torques fit after {rounds} re-plan(s)" if rounds else "torques fit without re-planning")
+            msg = (
+                f"torques fit after {rounds} re-plan(s)"
+                if rounds
+                else "torques fit without re-planning"
+            )
             return ReplanResult(plan, result, True, rounds, limits, f"{msg}: {plan.message}")
         if not torque_bad or other_bad:
-            return ReplanResult(plan, result, False, rounds, limits,
-                                f"cannot: the arm fails for reasons other than torque: {plan.message}")
+            return ReplanResult(
+                plan,
+                result,
+                False,
+                rounds,
+                limits,
+                f"cannot: the arm fails for reasons other than torque: {plan.message}",
+            )
         if rounds >= max_rounds:
-            return ReplanResult(plan, result, False, rounds, limits,
-                                f"cannot: torques still exceed the limits after {rounds} re-plans: {plan.message}")
+            return ReplanResult(
+                plan,
+                result,
+                False,
+                rounds,
+                limits,
+                f"cannot: torques still exceed the limits after {rounds} re-plans: {plan.message}",
+            )
         limit, reason = robot_force_limit(plan, result, task, arm, safety)
         if reason:
             return ReplanResult(plan, result, False, rounds, limits, f"cannot: {reason}")
@@ -1429,15 +1659,27 @@ def replan_for_robot(result, task, arm: Arm, base: pin.SE3, options: MappingOpti
         current = np.minimum(current, task.problem.bounds.force[1])
         if np.any(current <= task.problem.bounds.force[0]) or np.any(current <= 0):
             t = int(np.argmin(current))
-            return ReplanResult(plan, result, False, rounds, limits,
-                                f"cannot: the arm allows only {current[t]:.3g} N per force component at "
-                                f"step {t}, not above the task's lower force bound {task.problem.bounds.force[0]} N")
+            return ReplanResult(
+                plan,
+                result,
+                False,
+                rounds,
+                limits,
+                f"cannot: the arm allows only {current[t]:.3g} N per force component at "
+                f"step {t}, not above the task's lower force bound {task.problem.bounds.force[0]} N",
+            )
         limits.append(current.copy())
         problem = replace(task.problem, robot_force_limit=current)
         rounds += 1
         result = solve(problem, task.points, stocs_options)
         if not result.success:
-            return ReplanResult(plan, result, False, rounds, limits,
-                                f"cannot: STOCS finds no plan with the robot force bounded by "
-                                f"{np.round(current, 3).tolist()} N ({result.status}: {result.message})")
+            return ReplanResult(
+                plan,
+                result,
+                False,
+                rounds,
+                limits,
+                f"cannot: STOCS finds no plan with the robot force bounded by "
+                f"{np.round(current, 3).tolist()} N ({result.status}: {result.message})",
+            )
         plan = map_to_robot(result, task, arm, base, options)

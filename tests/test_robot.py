@@ -64,9 +64,13 @@ def test_panda_model_and_tool_frame(panda):
     assert panda.model.nq == 7  # fingers locked
     assert panda.tool_frame == "panda_hand_tcp"
     names = {panda.collision_model.geometryObjects[i].name for i in panda.patch_geometry}
-    assert names == {"panda_hand_0"} | {f"panda_{side}finger_{k}" for side in ("left", "right") for k in range(4)}
+    assert names == {"panda_hand_0"} | {
+        f"panda_{side}finger_{k}" for side in ("left", "right") for k in range(4)
+    }
     assert "panda_link7" not in panda.patch_frames  # the wrist is checked against the object
-    assert all("link0" in panda.collision_model.geometryObjects[i].name for i in panda.base_geometry)
+    assert all(
+        "link0" in panda.collision_model.geometryObjects[i].name for i in panda.base_geometry
+    )
 
 
 def test_ur5_loads_with_tool0():
@@ -83,7 +87,9 @@ def test_urdf_path_with_package_dirs(panda):
     urdf = wrapper.urdf if hasattr(wrapper, "urdf") else None
     if urdf is None:
         pytest.skip("example-robot-data does not expose the URDF path")
-    share = str(urdf).split("/example-robot-data/")[0]  # package://example-robot-data/... lives here
+    share = str(urdf).split("/example-robot-data/")[
+        0
+    ]  # package://example-robot-data/... lives here
     arm = Arm.load(urdf, tool_frame="tool0", package_dirs=[share])
     assert arm.model.nq == 6 and arm.collision_model.ngeoms > 0
     with pytest.raises(ArmError, match=r"does not load .*could not be found.*package dirs"):
@@ -101,7 +107,7 @@ def test_unknown_robot_and_frame_are_clear_errors():
 
 def test_placed_models_bake_the_base(panda):
     base = base_from_xyz_yaw(0.3, -0.2, 0.1, 0.7)
-    model, visual, collision = panda.placed_models(base)
+    model, _visual, collision = panda.placed_models(base)
     q = panda.random_configuration(np.random.default_rng(3))
     data = model.createData()
     pin.framesForwardKinematics(model, data, q)
@@ -109,7 +115,11 @@ def test_placed_models_bake_the_base(panda):
     assert np.allclose(data.oMf[panda.tool_frame_id].homogeneous, expected.homogeneous, atol=1e-12)
     gdata = pin.GeometryData(collision)
     pin.updateGeometryPlacements(model, data, collision, gdata, q)
-    assert np.allclose(gdata.oMg[0].translation, base.translation + base.rotation @ panda.collision_model.geometryObjects[0].placement.translation)
+    assert np.allclose(
+        gdata.oMg[0].translation,
+        base.translation
+        + base.rotation @ panda.collision_model.geometryObjects[0].placement.translation,
+    )
 
 
 # =========================================================================== IK
@@ -151,7 +161,7 @@ def test_ik_error_jacobian_matches_finite_differences(panda):
     for _ in range(5):
         q = panda.random_configuration(rng)
         target = panda.tool_placement(panda.random_configuration(rng))
-        e, J = ik_error(panda, q, target)
+        _, J = ik_error(panda, q, target)
         fd = np.zeros_like(J)
         for k in range(panda.model.nv):
             dq = np.zeros(panda.model.nv)
@@ -182,8 +192,10 @@ def test_out_of_workspace_target_is_unreachable(panda):
     res = solve_ik(panda, target, panda.q_reference, IKOptions(restarts=3))
     assert not res.reached
     assert res.position_error > 1.0  # the residual is reported, not clipped away
-    assert np.isclose(res.position_error,
-                      np.linalg.norm(panda.tool_placement(res.q).translation - target.translation))
+    assert np.isclose(
+        res.position_error,
+        np.linalg.norm(panda.tool_placement(res.q).translation - target.translation),
+    )
 
 
 # =========================================================================== wrench and torques
@@ -196,7 +208,9 @@ def test_patch_wrench_is_the_sum_of_moments():
     for p, fj in zip(points, forces):
         f += fj
         r = p - origin
-        m += np.array([r[1] * fj[2] - r[2] * fj[1], r[2] * fj[0] - r[0] * fj[2], r[0] * fj[1] - r[1] * fj[0]])
+        m += np.array(
+            [r[1] * fj[2] - r[2] * fj[1], r[2] * fj[0] - r[0] * fj[2], r[0] * fj[1] - r[1] * fj[0]]
+        )
     assert np.allclose(W, np.concatenate([f, m]), atol=1e-13)
 
 
@@ -221,7 +235,14 @@ def test_static_torques_match_rnea_with_external_force(panda):
         assert np.max(np.abs(tau - ref)) < 1e-9
         v, a = rng.normal(size=model.nv), rng.normal(size=model.nv)
         assert np.max(np.abs(dynamic_torques(panda, q, np.zeros(7), np.zeros(7), W) - tau)) < 1e-9
-        assert np.max(np.abs(dynamic_torques(panda, q, v, a, np.zeros(6)) - pin.rnea(model, data, q, v, a))) < 1e-9
+        assert (
+            np.max(
+                np.abs(
+                    dynamic_torques(panda, q, v, a, np.zeros(6)) - pin.rnea(model, data, q, v, a)
+                )
+            )
+            < 1e-9
+        )
 
 
 # =========================================================================== collisions
@@ -230,19 +251,28 @@ def _coal_distance(scene: CollisionScene, i: int, j: int) -> float:
     a, b = gm.geometryObjects[i], gm.geometryObjects[j]
     Ta = coal.Transform3s(gd.oMg[i].rotation, gd.oMg[i].translation)
     Tb = coal.Transform3s(gd.oMg[j].rotation, gd.oMg[j].translation)
-    return coal.distance(a.geometry, Ta, b.geometry, Tb, coal.DistanceRequest(), coal.DistanceResult())
+    return coal.distance(
+        a.geometry, Ta, b.geometry, Tb, coal.DistanceRequest(), coal.DistanceResult()
+    )
 
 
 def test_collisions_detected_clear_and_equal_to_coal(panda):
     q = panda.q_reference
     probe = CollisionScene(panda, [EnvironmentPart("plane", HalfSpace([0, 0, 1], 0.0))])
     probe.check(q)
-    lowest = min(_coal_distance(probe, p.first, p.second) for p in probe.geom_model.collisionPairs
-                 if p.second in probe.env_ids)  # height of the lowest non-base link
+    lowest = min(
+        _coal_distance(probe, p.first, p.second)
+        for p in probe.geom_model.collisionPairs
+        if p.second in probe.env_ids
+    )  # height of the lowest non-base link
     # A table top 20 cm up through the arm: collision; 2 cm below the lowest link: clear.
     for offset, expect_hit in ((lowest + 0.2, True), (lowest - 0.02, False)):
-        parts = [EnvironmentPart("plane", HalfSpace([0, 0, 1], offset)),
-                 EnvironmentPart("box", Box(pin.SE3(np.eye(3), np.array([2.0, 0, offset])), [0.1, 0.1, 0.1]))]
+        parts = [
+            EnvironmentPart("plane", HalfSpace([0, 0, 1], offset)),
+            EnvironmentPart(
+                "box", Box(pin.SE3(np.eye(3), np.array([2.0, 0, offset])), [0.1, 0.1, 0.1])
+            ),
+        ]
         scene = CollisionScene(panda, parts)
         scene.set_base(pin.SE3.Identity())
         report = scene.check(q)
@@ -265,7 +295,9 @@ def test_collisions_detected_clear_and_equal_to_coal(panda):
 
 
 def test_moving_the_base_moves_the_scene(panda):
-    parts = [EnvironmentPart("box", Box(pin.SE3(np.eye(3), np.array([0.5, 0.0, 0.5])), [0.1, 0.1, 0.1]))]
+    parts = [
+        EnvironmentPart("box", Box(pin.SE3(np.eye(3), np.array([0.5, 0.0, 0.5])), [0.1, 0.1, 0.1]))
+    ]
     scene = CollisionScene(panda, parts)
     q = panda.q_reference
     scene.set_base(pin.SE3.Identity())
@@ -283,7 +315,9 @@ def test_patch_frame_and_targets(panda):
     assert np.allclose(M.translation, rb.points.mean(axis=0))
     n = rb.normals.mean(axis=0)
     assert np.allclose(M.rotation[:, 2], n / np.linalg.norm(n))
-    assert np.allclose(M.rotation.T @ M.rotation, np.eye(3), atol=1e-12) and np.isclose(np.linalg.det(M.rotation), 1)
+    assert np.allclose(M.rotation.T @ M.rotation, np.eye(3), atol=1e-12) and np.isclose(
+        np.linalg.det(M.rotation), 1
+    )
     assert np.allclose(M.rotation[:, 1], [0, 1, 0], atol=1e-9)  # patch_x chosen so y is the edge
 
 
@@ -333,7 +367,10 @@ def _check_plan_independently(plan: ArmPlan, task, result, arm: Arm):
             Tg = coal.Transform3s(oMg.rotation, oMg.translation)
             if i not in arm.base_geometry:
                 req, res = coal.CollisionRequest(), coal.CollisionResult()
-                assert not coal.collide(go.geometry, Tg, plane, coal.Transform3s(), req, res), (t, go.name)
+                assert not coal.collide(go.geometry, Tg, plane, coal.Transform3s(), req, res), (
+                    t,
+                    go.name,
+                )
             if go.name not in patch:
                 req, res = coal.CollisionRequest(), coal.CollisionResult()
                 To = coal.Transform3s(oMb.rotation, oMb.translation)
@@ -346,8 +383,10 @@ def test_end_to_end_with_base_search(panda, solved, name):
     plan, stats = search_base(result, task, panda)
     assert plan.ok, plan.message
     assert stats["feasible"] >= 1
-    assert all(s.reached and not s.colliding and s.torque_ratio <= 1 and s.velocity_ratio <= 1
-               for s in plan.steps)
+    assert all(
+        s.reached and not s.colliding and s.torque_ratio <= 1 and s.velocity_ratio <= 1
+        for s in plan.steps
+    )
     _check_plan_independently(plan, task, result, panda)
     # The task file's own base gives an executable plan as well.
     fixed = map_to_robot(result, task, panda)
@@ -402,7 +441,9 @@ def test_replanning_bounds_the_robot_force_until_the_torques_fit(panda, solved):
     assert not first.ok and any(s.torque_ratio > 1 for s in first.steps)
     limit, reason = robot_force_limit(first, result, task, weak)
     assert not reason and np.all(limit > 0)
-    out = replan_for_robot(result, task, weak, task.arm.base, stocs_options=stocs_options_for(task, verbose=False))
+    out = replan_for_robot(
+        result, task, weak, task.arm.base, stocs_options=stocs_options_for(task, verbose=False)
+    )
     assert out.success, out.message
     assert out.rounds >= 1 and out.result.success
     assert out.plan.ok and all(s.torque_ratio <= 1 for s in out.plan.steps)
@@ -432,7 +473,9 @@ def test_robot_force_limit_bounds_the_torques(panda, solved):
     limit, reason = robot_force_limit(plan, result, task, panda, safety=0.9)
     assert not reason
     pb = task.problem
-    dirs = np.concatenate([pb.robot.normals[:, None], pyramid_edges(pb.robot.normals, pb.friction_edges)], axis=1)
+    dirs = np.concatenate(
+        [pb.robot.normals[:, None], pyramid_edges(pb.robot.normals, pb.friction_edges)], axis=1
+    )
     rng = np.random.default_rng(5)
     for t, oMb in enumerate(result.poses):
         q = plan.q[t]
@@ -461,9 +504,15 @@ def test_force_limit_reaches_the_inner_problem_bounds(tmp_path):
     assert np.allclose(hi[idx], limit[:, None, None]) and np.allclose(lo[idx], 0.0)
     with pytest.raises(ValueError, match="robot_force_limit must have shape"):
         dataclasses.replace(task.problem, robot_force_limit=np.ones(3))
-    text = (task.source.read_text().replace("friction = 1.0\n\n[arm]", "friction = 1.0\nforce_limit = 4.0\n\n[arm]"))
+    text = task.source.read_text().replace(
+        "friction = 1.0\n\n[arm]", "friction = 1.0\nforce_limit = 4.0\n\n[arm]"
+    )
     path = tmp_path / "limited.toml"
-    path.write_text(text.replace('"../objects/box.obj"', f'"{task.source.parent.parent / "objects" / "box.obj"}"'))
+    path.write_text(
+        text.replace(
+            '"../objects/box.obj"', f'"{task.source.parent.parent / "objects" / "box.obj"}"'
+        )
+    )
     assert np.allclose(load_task(path).problem.robot_force_limit, 4.0)
     path.write_text(path.read_text().replace("force_limit = 4.0", "force_limit = [1.0, 2.0]"))
     with pytest.raises(TaskError, match=r"\[robot\] force_limit must have 11 entries"):
@@ -482,17 +531,25 @@ def test_result_and_task_that_do_not_belong_together(panda, solved):
     other, _ = solved["box_pivot"]
     with pytest.raises(ArmError, match="robot contacts"):
         map_to_robot(result, other, panda, task.arm.base)
-    short = dataclasses.replace(result, pose_array=result.pose_array[:5], robot_points=result.robot_points[:5],
-                                robot_forces=result.robot_forces[:5])
+    short = dataclasses.replace(
+        result,
+        pose_array=result.pose_array[:5],
+        robot_points=result.robot_points[:5],
+        robot_forces=result.robot_forces[:5],
+    )
     with pytest.raises(ArmError, match="5 steps but task 'box_push' has n_steps = 11"):
         map_to_robot(short, task, panda, task.arm.base)
 
 
 def test_bad_arm_table_names_the_key(tmp_path):
     task = load_builtin("box_push")
-    text = task.source.read_text().replace('"../objects/box.obj"', f'"{task.source.parent.parent / "objects" / "box.obj"}"')
+    text = task.source.read_text().replace(
+        '"../objects/box.obj"', f'"{task.source.parent.parent / "objects" / "box.obj"}"'
+    )
     path = tmp_path / "bad.toml"
-    path.write_text(text.replace("base = [0.55, 0.15, 0.0, 1.5707963267948966]", "base = [0.55, 0.15]"))
+    path.write_text(
+        text.replace("base = [0.55, 0.15, 0.0, 1.5707963267948966]", "base = [0.55, 0.15]")
+    )
     with pytest.raises(TaskError, match=r"bad.toml: \[arm\] base must have 4 entries, got 2"):
         load_task(path)
     path.write_text(text.replace("point_contact = false", "point_contakt = false"))
@@ -501,7 +558,7 @@ def test_bad_arm_table_names_the_key(tmp_path):
 
 
 def test_cli_robot_subcommand(solved, tmp_path, capsys):
-    task, result = solved["box_push"]
+    _, result = solved["box_push"]
     stem = tmp_path / "box_push"
     result.save(stem)
     assert main(["robot", str(stem), "--task", "box_push"]) == 0
@@ -509,7 +566,21 @@ def test_cli_robot_subcommand(solved, tmp_path, capsys):
     assert "executable" in out and (tmp_path / "box_push_arm.json").is_file()
     assert ArmPlan.load(tmp_path / "box_push_arm").ok
     # Base in the object's path: not executable, exit 3, the table says why.
-    assert main(["robot", str(stem), "--task", "box_push", "--base", "0.5,0.5,0,0", "--out", str(tmp_path / "x")]) == 3
+    assert (
+        main(
+            [
+                "robot",
+                str(stem),
+                "--task",
+                "box_push",
+                "--base",
+                "0.5,0.5,0,0",
+                "--out",
+                str(tmp_path / "x"),
+            ]
+        )
+        == 3
+    )
     assert "NOT executable" in capsys.readouterr().out
     # Bad input: exit 2 with a message naming the problem.
     assert main(["robot", str(stem), "--task", "box_push", "--robot", "pandaa"]) == 2
@@ -539,7 +610,7 @@ def test_point_contact_mapping_matches_position_and_approach(panda, solved):
 
 
 def test_cli_replan_flag_when_the_torques_already_fit(solved, tmp_path, capsys):
-    task, result = solved["box_push"]
+    _, result = solved["box_push"]
     stem = tmp_path / "box_push"
     result.save(stem)
     assert main(["robot", str(stem), "--task", "box_push", "--replan"]) == 0
