@@ -329,7 +329,17 @@ def _check_plan_independently(plan: ArmPlan, task, result, arm: Arm):
     bMpatch = patch_frame(pb.robot.points, pb.robot.normals, task.arm.patch_x)
     bMtool = bMpatch * task.arm.tool_offset
     lo, hi = model.lowerPositionLimit, model.upperPositionLimit
-    plane = coal.Halfspace(np.array([0.0, 0.0, 1.0]), 0.0)
+    # The environment's parts as Coal shapes, written here from the task (planes and boxes:
+    # the built-in tasks' parts).
+    env = []
+    for part in task.environment_parts:
+        if isinstance(part.sdf, HalfSpace):
+            env.append((coal.Halfspace(part.sdf.normal, part.sdf.offset), coal.Transform3s()))
+        elif isinstance(part.sdf, Box):
+            shape = coal.Box(*(2 * part.sdf.half_extents))
+            env.append((shape, coal.Transform3s(part.sdf.rotation, part.sdf.translation)))
+        else:
+            raise AssertionError(f"no independent check for a {part.kind} part")
     bvh = coal.BVHModelOBBRSS()
     bvh.beginModel(task.mesh.n_faces, task.mesh.n_vertices)
     bvh.addVertices(np.asarray(task.mesh.vertices))
@@ -360,17 +370,16 @@ def _check_plan_independently(plan: ArmPlan, task, result, arm: Arm):
         tau = pin.computeGeneralizedGravity(model, data, q) + J_world.T @ W
         assert np.allclose(tau, plan.tau[t], atol=1e-9)
         assert np.all(np.abs(tau) <= model.effortLimit)
-        # Collisions: every non-base link clear of the table, every non-patch link of the object.
+        # Collisions: every non-base link clear of the environment, every non-patch link of
+        # the object.
         pin.updateGeometryPlacements(model, data, gm, gd, q)
         for i, go in enumerate(gm.geometryObjects):
             oMg = plan.base * gd.oMg[i]
             Tg = coal.Transform3s(oMg.rotation, oMg.translation)
             if i not in arm.base_geometry:
-                req, res = coal.CollisionRequest(), coal.CollisionResult()
-                assert not coal.collide(go.geometry, Tg, plane, coal.Transform3s(), req, res), (
-                    t,
-                    go.name,
-                )
+                for shape, Te in env:
+                    req, res = coal.CollisionRequest(), coal.CollisionResult()
+                    assert not coal.collide(go.geometry, Tg, shape, Te, req, res), (t, go.name)
             if go.name not in patch:
                 req, res = coal.CollisionRequest(), coal.CollisionResult()
                 To = coal.Transform3s(oMb.rotation, oMb.translation)
@@ -615,3 +624,17 @@ def test_cli_replan_flag_when_the_torques_already_fit(solved, tmp_path, capsys):
     result.save(stem)
     assert main(["robot", str(stem), "--task", "box_push", "--replan"]) == 0
     assert "torques fit without re-planning" in capsys.readouterr().out
+
+
+def test_the_independent_check_rejects_a_bad_plan(panda, solved):
+    """The end-to-end checker is not vacuous: a base in the object's path fails it."""
+    task, result = solved["box_push"]
+    plan = map_to_robot(result, task, panda, base_from_xyz_yaw(0.5, 0.5, 0.0, 0.0))
+    assert not plan.ok
+    with pytest.raises(AssertionError):
+        _check_plan_independently(plan, task, result, panda)
+    # A plan whose torques were tampered with fails the torque recomputation.
+    good = map_to_robot(result, task, panda)
+    good.tau = good.tau + 1e-6
+    with pytest.raises(AssertionError):
+        _check_plan_independently(good, task, result, panda)
