@@ -92,18 +92,21 @@ def _map_and_report(args, result, task, out) -> int:
     arm = Arm.load(robot)
     options = MappingOptions(point_contact=True if args.point_contact else None, dynamic=args.dynamic)
     base = _parse_base(args.base)
-    if args.search_base or (base is None and (task.arm is None or task.arm.base is None)):
+    # The task's [arm] base belongs to its own robot: another robot searches one.
+    task_base = task.arm.base if task.arm is not None and task.arm.robot == robot else None
+    plan = None
+    if args.search_base or (base is None and task_base is None):
         plan, stats = search_base(result, task, arm, options)
         base = plan.base
         print(f"base search {stats['mapped']} placements mapped ({stats['reachable']} of "
               f"{stats['candidates']} candidates within reach), {stats['feasible']} feasible, "
               f"{stats['time']:.2f} s")
     if getattr(args, "replan", False):
-        outcome = replan_for_robot(result, task, arm, base if base is not None else task.arm.base, options)
+        outcome = replan_for_robot(result, task, arm, base if base is not None else task_base, options)
         plan = outcome.plan
         print(f"re-plan     {outcome.rounds} STOCS re-solve(s): {outcome.message}")
-    else:
-        plan = map_to_robot(result, task, arm, base, options)
+    elif plan is None:
+        plan = map_to_robot(result, task, arm, base if base is not None else task_base, options)
     xyzq = plan.base_array
     print(f"arm         {arm.name}, tool {arm.tool_frame}, base xyz {np.round(xyzq[:3], 4).tolist()} "
           f"quat xyzw {np.round(xyzq[3:], 4).tolist()}")
