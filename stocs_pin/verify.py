@@ -709,7 +709,10 @@ def check(problem: TrajectoryProblem, result, cloud: np.ndarray, options=None, *
         fn = np.einsum("tkj,tkj->tk", fr, n_w)
         ft = np.linalg.norm(fr - fn[..., None] * n_w, axis=2)
         robot_cone = np.max(ft - problem.robot.friction * fn, axis=1)
-        robot_bound = np.max(np.maximum(flo - fn, fn - fhi), axis=1)
+        # The robot's normal force is a pyramid coordinate: bounded like every force, and per
+        # step by the arm's limit when the plan was re-planned for it (robot_force_limit).
+        r_hi = np.full(T, fhi) if problem.robot_force_limit is None else np.minimum(fhi, problem.robot_force_limit)
+        robot_bound = np.max(np.maximum(flo - fn, fn - r_hi[:, None]), axis=1)
     if problem.quasi_dynamic and T > 1:
         I_w = R[1:] @ body.inertia @ np.swapaxes(R[1:], 1, 2)
         F[1:] -= m * v_fd[1:] / dt

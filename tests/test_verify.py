@@ -398,3 +398,22 @@ def test_exact_distance_keeps_its_sign_inside_a_thin_baked_board(tmp_path):
     points = np.stack([np.full(5, 0.013), np.full(5, 0.021), heights], axis=1)
     expected = np.where(heights < -3e-3, -(heights + 6e-3), heights)  # nearer the bottom face
     np.testing.assert_allclose(exact_distance(points, [part]), expected, atol=1e-9)
+
+
+def test_robot_force_limit_is_checked():
+    """A re-planned problem's per-step robot force limit (robot.py) is part of the check."""
+    from dataclasses import replace as dc_replace
+
+    from stocs_pin.stocs import solve, stocs_options_for
+    from stocs_pin.tasks import load_builtin
+    from stocs_pin.verify import check
+
+    task = load_builtin("box_push")
+    result = solve(task.problem, task.points, stocs_options_for(task))
+    assert check(task.problem, result, task.points).passes()
+    peak = float(np.max(np.einsum("tkj,tkj->tk", result.robot_forces,
+                                  np.einsum("tij,kj->tki", np.array([p.rotation for p in result.poses]),
+                                            task.problem.robot.normals))))
+    tight = dc_replace(task.problem, robot_force_limit=np.full(task.problem.n_steps, 0.5 * peak))
+    names = [f.name for f in check(tight, result, task.points).failures()]
+    assert "force_bound" in names, names
