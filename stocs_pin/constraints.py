@@ -16,7 +16,7 @@ block                  kind        rows
 ``distance_slack``     equality    ``s_phi - phi(x_t + R_t y)``, one per index point
 ``cone_slack``         equality    ``s_cone - (mu lam_n - sum lam_f)``, one per point
 ``slip_slack``         equality    ``s_slip_k - (gamma + d_k . v_p)``, k per point (sliding)
-``complementarity``    compl.      ``a * b <= eps`` for the pairs of ``complementarity_pairs``
+``complementarity``    compl.      ``a * b <= eps * s_ab`` for the pairs of ``complementarity_pairs``
 ``robot_cone``         inequality  ``mu_r u_n - sum u_f >= 0``, one per robot contact and step
 ``start_rotation``     inequality  ``|log3(R_start^T R_0)|_inf <= tol`` (3 rows)
 ``goal_rotation``      inequality  the same at the last step
@@ -380,13 +380,29 @@ class SlipSlack(ConstraintBlock):
 
 
 class Complementarity(ConstraintBlock):
-    """Scholtes-relaxed complementarity ``a * b <= eps`` for every pair of
-    :meth:`~stocs_pin.mpcc.InnerMPCC.complementarity_pairs` (``eps`` in N m)."""
+    """Scholtes-relaxed complementarity ``a * b <= eps * s_ab`` for every pair of
+    :meth:`~stocs_pin.mpcc.InnerMPCC.complementarity_pairs`.
+
+    ``eps`` is dimensionless; ``s_ab`` (:meth:`pair_scale`) is the pair's unit: weight x
+    object size ``W L`` (N m) for ``(lam_n, s_phi)``, weight x speed scale ``W L / dt``
+    (N m/s) for the sliding pairs ``(lam_f_k, s_slip_k)`` and ``(gamma, s_cone)``. Rows are
+    divided by ``s_ab``, so one eps means the same relative slack for every task and pair.
+    """
 
     name, kind = "complementarity", RowKind.COMPLEMENTARITY
 
     def n_rows(self, model) -> int:
         return len(model.complementarity_pairs()[0])
+
+    @staticmethod
+    def pair_scale(model) -> np.ndarray:
+        """``s_ab`` of each pair, in the order of ``complementarity_pairs`` (N m or N m/s)."""
+        ca, _ = model.complementarity_pairs()
+        L = model.layout
+        normal = np.zeros(L.size, dtype=bool)
+        if L.n_points:
+            normal[L.point(L.LAM_N)] = True
+        return np.where(normal[ca], model.force_scale * model.length_scale, model.force_scale * model.speed_scale)
 
     def assemble(self, q, rows, jac):
         model = q.model
@@ -396,8 +412,8 @@ class Complementarity(ConstraintBlock):
         if jac is not None:
             jac.add(rows[:, None], ca[:, None], q.z[cb][:, None, None])
             jac.add(rows[:, None], cb[:, None], q.z[ca][:, None, None])
-        return BlockValues(values, np.full(n, 1.0 / (model.force_scale * model.length_scale)),
-                           np.full(n, -INF), np.full(n, q.eps))
+        scale = self.pair_scale(model)
+        return BlockValues(values, 1.0 / scale, np.full(n, -INF), q.eps * scale)
 
 
 class RobotCone(ConstraintBlock):

@@ -42,6 +42,7 @@ import proxsuite
 import scipy.sparse as sp
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
+from .constraints import Complementarity
 from .mpcc import INF, InnerMPCC, Iterate, MPCCWorkspace
 
 log = logging.getLogger(__name__)
@@ -56,6 +57,12 @@ class Status(enum.Enum):
 
     CONVERGED = "converged"
     """Feasible to tolerance at the final relaxation ``eps_min``."""
+    STALLED = "stalled"
+    """The line search could not reduce a violation already within 10x the tolerance at
+    ``eps_min``: near a solution, at the noise floor of the QPs, but *not* feasible to
+    tolerance. Not a success by itself: the STOCS loop treats it as the end of the inner
+    solve, and its plan is a success only if the independent check passes with the
+    tolerances of a converged solve (:func:`stocs_pin.stocs.solve`)."""
     ITERATION_LIMIT = "iteration_limit"
     """The QP budget ran out before convergence."""
     INFEASIBLE = "infeasible"
@@ -64,27 +71,44 @@ class Status(enum.Enum):
     """NaN/inf in the problem data or a QP that proxsuite could not solve."""
     INTERRUPTED = "interrupted"
     """The caller's ``interrupt`` test stopped the solve after an accepted step."""
+    RELAXED = "relaxed"
+    """The homotopy stopped short of ``eps_min``: a tighter stage failed (infeasible, stalled
+    progress or out of budget) after the stage at ``SQPResult.eps > eps_min`` had converged;
+    the iterate is that stage's solution. Not a success by itself: the STOCS loop stops
+    there (growing the index set does not tighten a relaxation), and the independent check
+    with the tolerances of ``eps_min`` decides."""
 
 
 @dataclass(frozen=True)
 class ScholtesOptions:
-    """Relaxation schedule ``eps_0 > eps_1 > ... >= eps_min`` of ``a b <= eps``.
+    """Relaxation schedule ``eps_0 > eps_1 > ... >= eps_min`` of ``a b <= eps s_ab``.
+
+    ``eps`` is **dimensionless**: each pair's row is ``a b <= eps s_ab`` with ``s_ab`` the
+    pair's unit (:meth:`stocs_pin.constraints.Complementarity.pair_scale`): weight x object
+    size ``W L`` for ``(lam_n, s_phi)``, weight x speed scale ``W L / dt`` for the sliding
+    pairs. A normal force of a fraction ``f`` of the weight may thus act across a gap of at
+    most ``eps L / f`` (plus the SQP tolerance's share); at ``eps_min = 1e-6`` that is
+    ``1e-4 L`` for 1 % of the weight, 0.01 mm on a 10 cm object (the paper's ``1e-4`` N m
+    was ``1e-3`` here for a 0.1 kg box 10 cm across). Polishing pins most pairs exactly.
 
     Attributes:
-        eps_initial: first relaxation (N m for contact pairs); default 1e-4.
-        eps_min: final relaxation; the paper's complementarity threshold 1e-4 is the default.
-        reduction: factor between stages, in (0, 1). Default 0.01.
+        eps_initial: first relaxation: loose, so the first stage finds the contact mode
+            without the complementarity pinning it. Default 1e-2.
+        eps_min: final relaxation. Default 1e-6.
+        reduction: factor between stages, in (0, 1). Default 0.01 (stages 1e-2, 1e-4, 1e-6).
         stage_tolerance: scaled feasibility tolerance of the intermediate stages (looser
             than the final one, since they only warm-start the next). Default 1e-5.
         polish: after a converged intermediate stage with eps <= polish_below, pin the
-            clearly identified member of each pair at zero and solve the rest at eps_min,
-            skipping the remaining stages when that works. Default True.
-        polish_below: largest eps at which polishing is tried. Default 1e-4.
+            clearly identified member of each pair at zero (:data:`POLISH_RATIO`) and solve
+            the rest at eps_min, skipping the remaining stages when that works. Default True.
+        polish_below: largest eps at which polishing is tried. Default 1e-4: from 1e-2
+            the jump to eps_min was infeasible on box_push (ambiguous pairs at 1e-2 cannot
+            drop 1e4 times in one linearisation), a wasted QP per solve.
         polish_iterations: QP budget of one polishing attempt. Default 3.
     """
 
-    eps_initial: float = 1e-4
-    eps_min: float = 1e-4
+    eps_initial: float = 1e-2
+    eps_min: float = 1e-6
     reduction: float = 0.01
     stage_tolerance: float = 1e-5
     polish: bool = True
@@ -100,13 +124,19 @@ class ScholtesOptions:
             raise ValueError(f"reduction must be in (0, 1), got {self.reduction}")
         if not self.stage_tolerance > 0:
             raise ValueError(f"stage_tolerance must be > 0, got {self.stage_tolerance}")
+        if not self.polish_below > 0:
+            raise ValueError(f"polish_below must be > 0, got {self.polish_below}")
+        if self.polish_iterations < 1:
+            raise ValueError(f"polish_iterations must be >= 1, got {self.polish_iterations}")
 
     def schedule(self, start: float | None = None) -> list[float]:
         """The eps values, from ``start`` (default ``eps_initial``) down to ``eps_min``."""
         eps = self.eps_initial if start is None else max(start, self.eps_min)
         out = [eps]
-        while out[-1] > self.eps_min * (1 + 1e-12):
-            out.append(max(out[-1] * self.reduction, self.eps_min))
+        while out[-1] > self.eps_min * (1 + 1e-9):
+            nxt = out[-1] * self.reduction
+            # The last stage is eps_min exactly (1e-2 * 1e-2 * 1e-2 is not 1e-6 in floats).
+            out.append(nxt if nxt > self.eps_min * (1 + 1e-9) else self.eps_min)
         return out
 
 
@@ -119,6 +149,13 @@ ELASTIC_RETRY_RATIO = 0.5
 #: On plane_koala, retries with index points 1-5 mm deep all failed and those at most
 #: 0.1 mm deep solved (the object is 0.25 m across).
 PLAIN_RETRY_DEPTH = 1e-3
+
+#: A tightening stage (warm-started from a converged looser one) is stopped when its last
+#: ``SQPOptions.stall_window`` QPs reduced the l1 merit by less than this fraction: near a
+#: solution the SQP converges superlinearly, and on box_pivot the stage at eps 1e-6 crept at
+#: 4-8 % per QP for 14 QPs (3.2 s) without getting there. Checked on the tasks not used to
+#: tune it: see tools/bench_contact_gaps.py and the report of issue 12.
+TIGHTENING_DECREASE = 0.5
 
 #: Halvings of a step flagged by the caller's ``interrupt`` test before giving up on it.
 INTERRUPT_HALVINGS = 8
@@ -296,6 +333,11 @@ class SQPResult:
     def converged(self) -> bool:
         return self.status is Status.CONVERGED
 
+    @property
+    def ended_near_solution(self) -> bool:
+        """Converged, or stalled within 10x the tolerance (:attr:`Status.STALLED`)."""
+        return self.status in (Status.CONVERGED, Status.STALLED)
+
 
 def residuals(mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float) -> Residuals:
     """Unscaled residuals of ``it`` (see :class:`Residuals`), frames from ``ws``."""
@@ -315,6 +357,17 @@ def residuals(mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float) -> Re
         equality=float(np.abs(ceq).max()) if len(ceq) else 0.0,
         inequality=float(max(0.0, other.max())) if len(other) else 0.0,
     )
+
+
+def pairs_within(mpcc: InnerMPCC, it: Iterate, eps: float, tolerance: float) -> bool:
+    """Whether every complementarity product meets its own row: ``a b <= (eps + tolerance)
+    s_ab`` (the relaxed row ``a b <= eps s_ab``, whose scaled violation a converged solve
+    keeps within the SQP ``tolerance``)."""
+    a, b = mpcc.complementarity_pairs()
+    if not len(a):
+        return True
+    z = it.values
+    return bool(np.all(z[a] * z[b] <= (eps + tolerance) * Complementarity.pair_scale(mpcc)))
 
 
 class SQPSolver:
@@ -443,12 +496,23 @@ class SQPSolver:
             log.info("%4s %9s %10s %10s %9s %6s %8s %7s", "iter", "eps", "merit", "viol", "step",
                      "alpha", "qp_iter", "qp_ms")
         status, message, eps, polished = Status.ITERATION_LIMIT, "", schedule[0], False
+        reached = None  # (eps, iterate) of the last converged stage
         for stage, eps in enumerate(schedule):
             final = stage == len(schedule) - 1
             tol = opts.tolerance if final else max(opts.tolerance, opts.scholtes.stage_tolerance)
-            status, message, it = self._run_stage(mpcc, ws, it, eps, tol, run)
+            status, message, it = self._run_stage(mpcc, ws, it, eps, tol, run, stall_plain=reached is not None)
+            if status is Status.STALLED and not final:
+                # Within 10x the stage tolerance: good enough to warm-start the next stage.
+                status = Status.CONVERGED
+            if status in (Status.INFEASIBLE, Status.ITERATION_LIMIT) and reached is not None:
+                # Keep the solution of the last converged relaxation rather than a failed
+                # iterate of the tighter one.
+                message = f"converged at eps {reached[0]:.0e}, not at eps {eps:.0e}: {message}"
+                status, (eps, it) = Status.RELAXED, reached
+                break
             if status is not Status.CONVERGED:
                 break
+            reached = (eps, it)
             # Polishing jumps from an intermediate stage straight to eps_min; once the final
             # stage has converged there is nothing left to gain.
             if opts.scholtes.polish and not final and eps <= opts.scholtes.polish_below and run.budget > run.used:
@@ -461,13 +525,13 @@ class SQPSolver:
                     )
                 finally:
                     ws.fixed_zero = None
-                if p_status is Status.CONVERGED:
-                    it = p_it
-                    a, b = mpcc.complementarity_pairs()
-                    if not len(a) or np.max(it.values[a] * it.values[b]) <= schedule[-1] * (1 + 1e-3):
-                        polished = True
-                        break
-                    # Ambiguous pairs kept their relaxation: go on down the schedule.
+                # Accepted only as a converged solve at eps_min (pinned members at 0 are the
+                # variable bounds): no other tolerance than the final stage's.
+                if p_status is Status.CONVERGED and pairs_within(mpcc, p_it, schedule[-1], opts.tolerance):
+                    it, eps, polished = p_it, schedule[-1], True
+                    break
+                # A wrong guess (infeasible, or not converged in its budget): go on down the
+                # schedule from the unpolished iterate.
         t0 = time.perf_counter()
         mpcc.refresh_frames(ws, it)
         res = residuals(mpcc, ws, it, eps)
@@ -480,22 +544,37 @@ class SQPSolver:
 
     @staticmethod
     def _polish_mask(mpcc: InnerMPCC, it: Iterate) -> np.ndarray:
-        """Variables to fix at zero: the relatively smaller member of each pair."""
+        """Variables to fix at zero: the relatively smaller member of each clearly identified
+        distance pair ``(lam_n, s_phi)``: no force where the gap is open, no gap where the
+        force is on. The sliding pairs keep their relaxation at eps_min: on box_push,
+        pinning them (at eps 1e-2 or 1e-4) made every polishing QP infeasible, pinning the
+        distance pairs alone (at 1e-4) polished in 2 QPs."""
         a, b = mpcc.complementarity_pairs()
+        L = mpcc.layout
+        distance = np.zeros(L.size, dtype=bool)
+        if L.n_points:
+            distance[L.point(L.LAM_N)] = True
+        keep = distance[a]
+        a, b = a[keep], b[keep]
         scale = mpcc.variable_scale()
         z = it.values
         za, zb = z[a] / scale[a], z[b] / scale[b]
         # Only clearly identified pairs are pinned; ambiguous ones keep their relaxation.
         clear = np.minimum(za, zb) <= POLISH_RATIO * np.maximum(za, zb)
         a_smaller = za <= zb
-        mask = np.zeros(mpcc.layout.size, dtype=bool)
+        mask = np.zeros(L.size, dtype=bool)
         mask[a[clear & a_smaller]] = True
         mask[b[clear & ~a_smaller]] = True
         return mask
 
     def _run_stage(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float, tol: float, run: _Run,
-                   limit: int | None = None, elastic: bool = True):
+                   limit: int | None = None, elastic: bool = True, stall_plain: bool = False):
         """SQP iterations at fixed eps until the scaled violation is <= tol.
+
+        With ``stall_plain`` (a tightening stage, warm-started from a converged looser one)
+        the stall test also stops runs of plain QPs: a relaxation the SQP cannot reach in a
+        few QPs it does not reach in many (:data:`TIGHTENING_DECREASE`), and the caller keeps
+        the looser solution.
 
         Returns ``(status, message, iterate)``; ``run`` accumulates counts and timings.
         """
@@ -531,6 +610,9 @@ class SQPSolver:
             if elastic_run >= w and merit0 > (1.0 - opts.stall_decrease) * merits[-1 - w]:
                 return Status.INFEASIBLE, (f"stalled: {w} infeasible linearisations reduced the violation by less "
                                            f"than {opts.stall_decrease:.0%}"), it
+            if stall_plain and len(merits) > w and merit0 > (1.0 - TIGHTENING_DECREASE) * merits[-1 - w]:
+                return Status.INFEASIBLE, (f"stalled: {w} QPs reduced the violation by less than "
+                                           f"{TIGHTENING_DECREASE:.0%}"), it
             t0 = time.perf_counter()
             ceq, Jeq, cin, Jin, lo, hi = mpcc.linearize(ws, it, eps)
             es, ins = mpcc.row_scales(ws)
@@ -633,8 +715,9 @@ class SQPSolver:
                          viol0, entry.step_norm, entry.alpha, entry.qp_iterations, 1e3 * qp_time)
             if not accepted:
                 if viol0 <= 10.0 * tol:
-                    # At the noise floor of the QP's own tolerance no step can help.
-                    return Status.CONVERGED, "stalled within 10x the tolerance", it
+                    # At the noise floor of the QP's own tolerance no step can help; but the
+                    # tolerance is not met, so this is not "converged".
+                    return Status.STALLED, f"stalled within 10x the tolerance ({viol0:.1e} > {tol:.1e})", it
                 return Status.INFEASIBLE, "line search failed to reduce the violation", it
             it = trial
             if reason:

@@ -419,11 +419,17 @@ def solve(
             e = logs[-1]
             log.info("%5d %8.2f %5d %10.2e %10.2e %10.2e %7.2fs", k, e.index_points, e.sqp_iterations,
                      e.penetration, e.complementarity, e.balance, e.time)
-        if sqp_res.converged and penetration <= opts.penetration_tolerance:
-            status, message, success = Status.CONVERGED, "converged", True
+        ended = sqp_res.ended_near_solution or sqp_res.status is Status.RELAXED
+        if ended and penetration <= opts.penetration_tolerance:
+            # A stalled inner solve (within 10x the SQP tolerance) or one that stopped at a
+            # looser relaxation keeps its own status; it is a success only if the
+            # independent check passes with the tolerances of a converged solve at eps_min
+            # (_verified), which certifies the physics the same way.
+            status, success = sqp_res.status, True
+            message = "converged" if sqp_res.converged else f"inner solve {sqp_res.message}"
             break
         if not grew and k > 1:
-            if sqp_res.converged:
+            if ended:
                 status, message = Status.INFEASIBLE, (
                     f"stalled: whole-cloud penetration {penetration:.2e} m but the oracle found no new point")
                 break
@@ -442,9 +448,11 @@ def _verified(problem, result: StocsResult, cloud, opts, object_mesh, environmen
     physics = check(problem, result, cloud, opts, mesh=object_mesh, environment_parts=environment_parts)
     result.verification = physics.summary()
     if result.success and not physics.passes():
-        result.success, result.status = False, CHECK_FAILED
-        result.message = "converged, but the independent check failed: " + "; ".join(
+        result.message = f"{result.status}, but the independent check failed: " + "; ".join(
             str(f) for f in physics.failures())
+        result.success, result.status = False, CHECK_FAILED
+    elif result.success and result.status in (Status.STALLED.value, Status.RELAXED.value):
+        result.message += "; the independent check passed with the tolerances of a converged solve"
     return result
 
 

@@ -26,7 +26,7 @@ Checks (units in brackets; each has a tolerance in :class:`Tolerances`)
 ``start/goal_error``     ``max(|x - x_ref|_inf, |log3(R_ref^T R)|_inf)`` [m and rad]
 ``reported_points``      result's world points against the rebuilt ones [m]
 ``widest_loaded_gap``    largest ``phi`` at a contact point whose force exceeds 1 % of the
-                         weight [m] (reported; a failure only with a finite tolerance); with
+                         weight [m] (at most ``LOADED_GAP_TOLERANCE`` = 0.05 mm); with
                          the environment parts also on the exact environment (``_exact``:
                          Coal distances to mesh parts, not the grid)
 ``mesh_penetration``     exact object-mesh penetration into the environment, with Coal (see
@@ -64,6 +64,7 @@ from .problem import TrajectoryProblem
 __all__ = [
     "CHECK_FAILED",
     "LOADED_FORCE_FRACTION",
+    "LOADED_GAP_TOLERANCE",
     "REBUILD_TOLERANCE",
     "Failure",
     "MeshCheck",
@@ -82,6 +83,12 @@ CHECK_FAILED = "check_failed"
 #: of the object's weight.
 LOADED_FORCE_FRACTION = 1e-2
 
+#: Widest gap, m, that a contact force above ``LOADED_FORCE_FRACTION`` of the weight may
+#: act across (the goal of issue 12: forces only where the object touches). Unlike the
+#: other tolerances it is not derived from the solver's settings: it is what a plan must
+#: achieve, and the Scholtes homotopy (``ScholtesOptions``) is set to achieve it.
+LOADED_GAP_TOLERANCE = 5e-5
+
 #: Largest accepted distance between a reported world point and the one rebuilt from the
 #: pose, m: poses are stored as (x, y, z, qx, qy, qz, qw), whose round trip costs ~1e-16
 #: relative; anything above this is a different point.
@@ -94,14 +101,10 @@ class Tolerances:
     """Largest accepted value of each check (see the module docstring for the units).
 
     Build them with :meth:`from_options` from the options the solver used: every default
-    is derived from one solver setting, never written twice. ``widest_loaded_gap`` is
-    ``inf`` (report only) unless given, e.g. ``Tolerances.from_options(problem, options,
-    widest_loaded_gap=5e-5)`` for "no force above 1 % of the weight across a gap wider than
-    0.05 mm"; ``mesh_penetration`` defaults to ``penetration``.
-
-    The complementarity and dissipation tolerances read ``ScholtesOptions.eps_min`` in the
-    raw units the relaxation ``a b <= eps`` uses today (N m for distance pairs, N m/s for
-    sliding pairs); a scaled homotopy must update :meth:`from_options` with it.
+    is derived from one solver setting, never written twice, except ``widest_loaded_gap``:
+    ``LOADED_GAP_TOLERANCE`` (no force above 1 % of the weight across a gap wider than
+    0.05 mm), a goal rather than a consequence of the settings (``inf`` reports only);
+    ``mesh_penetration`` defaults to ``penetration``.
     """
 
     penetration: float
@@ -119,7 +122,7 @@ class Tolerances:
     start_error: float
     goal_error: float
     reported_points: float = REBUILD_TOLERANCE
-    widest_loaded_gap: float = math.inf
+    widest_loaded_gap: float = LOADED_GAP_TOLERANCE
     mesh_penetration: float | None = None  # None: same as ``penetration``
 
     def __post_init__(self):
@@ -137,18 +140,21 @@ class Tolerances:
 
         With ``tol = SQPOptions.tolerance`` (the largest scaled violation of a converged
         solve; rows are divided by the weight ``W``, weight x size ``W L``, size ``L``,
-        speed ``L / dt``), ``eps = ScholtesOptions.eps_min`` and the QP's ``eps_abs`` (how
-        well variable bounds hold):
+        speed ``V = L / dt``), the dimensionless ``eps = ScholtesOptions.eps_min`` (the rows
+        are ``a b <= eps W L`` for distance pairs, ``a b <= eps W V`` for sliding pairs,
+        :class:`~stocs_pin.constraints.Complementarity`) and the QP's ``eps_abs`` (how well
+        variable bounds hold):
 
         - penetration: ``StocsOptions.penetration_tolerance``;
         - twists: ``tol L / dt`` and ``tol / dt`` (backward Euler rows);
         - balance: ``tol W + m (tol L / dt) / dt`` and ``tol W L + |I| (tol / dt) / dt``
           (the balance rows, plus the twist residual carried through ``m v / dt``);
         - friction cone: ``tol W + (k + 1) eps_abs``;
-        - complementarity: ``eps + tol L (W + f_max)`` (the relaxed pair and the slack
-          residual of ``s_phi = phi``);
-        - dissipation: ``(k + 1)(eps + tol W L) + tol (L/dt)(k + 2) W_f`` with ``W_f = W +
+        - complementarity: ``eps W L + tol L (W + f_max)`` (the relaxed pair within its
+          scaled row tolerance, and the slack residual of ``s_phi = phi``);
+        - dissipation: ``(k + 1)(eps + tol) W V + tol V (k + 2) W_f`` with ``W_f = W +
           f_max`` (the k + 1 relaxed pairs, plus the slack and twist residuals);
+        - widest loaded gap: ``LOADED_GAP_TOLERANCE``;
         - bounds: ``eps_abs`` (forces, position) and the twist tolerances (velocities);
         - start/goal: the problem's relaxation plus ``max(tol, eps_abs)`` (rotation rows
           are unscaled, positions are bounds).
@@ -175,8 +181,8 @@ class Tolerances:
             balance_force=tol * W + m * (tol * L / dt) / dt,
             balance_torque=tol * W * L + inertia * (tol / dt) / dt,
             friction_cone=tol * W + (k + 1) * eps_abs,
-            complementarity=eps + tol * L * (W + f_max),
-            dissipation=(k + 1) * (eps + tol * W * L) + tol * speed * (k + 2) * (W + f_max),
+            complementarity=eps * W * L + tol * L * (W + f_max),
+            dissipation=(k + 1) * (eps + tol) * W * speed + tol * speed * (k + 2) * (W + f_max),
             twist_linear=tol * L / dt,
             twist_angular=tol / dt,
             velocity_bound=tol * L / dt + eps_abs,
@@ -185,6 +191,7 @@ class Tolerances:
             position_bound=eps_abs,
             start_error=problem.start_tolerance + max(tol, eps_abs),
             goal_error=problem.goal_tolerance + max(tol, eps_abs),
+            widest_loaded_gap=LOADED_GAP_TOLERANCE,
         )
         values.update(overrides)
         return cls(**values)

@@ -40,21 +40,22 @@ def test_solve_a_builtin_task_then_show_it(capsys, tmp_path):
 
 
 def test_a_plan_that_fails_the_check_prints_the_failures_and_exits_1(capsys, monkeypatch):
-    """The solve converges, but with a 1 um loaded-gap tolerance the independent check
-    fails: the CLI must list the failure (value and tolerance) and exit 1."""
+    """The solve converges, but with a zero balance tolerance the independent check fails
+    (box_push now touches exactly, so a loaded-gap tolerance no longer makes it fail): the
+    CLI must list the failure (value and tolerance) and exit 1."""
     from stocs_pin import verify
 
     original = verify.Tolerances.from_options.__func__
 
     def strict(cls, problem, options=None, **overrides):
-        return original(cls, problem, options, widest_loaded_gap=1e-6, **overrides)
+        return original(cls, problem, options, balance_force=0.0, **overrides)
 
     monkeypatch.setattr(verify.Tolerances, "from_options", classmethod(strict))
     assert main(["solve", "box_push"]) == 1
     out = capsys.readouterr().out
     assert "success     False (check_failed" in out
     assert "check       FAILED" in out
-    assert "failed    widest_loaded_gap = " in out and "> 1.000e-06" in out
+    assert "failed    balance_force = " in out and "> 0.000e+00" in out
 
 
 def test_bad_task_and_bad_oracle_are_exit_code_2(capsys, tmp_path):

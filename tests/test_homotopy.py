@@ -1,0 +1,252 @@
+"""The scaled Scholtes homotopy: per-row eps, schedule, polishing, STALLED, true contact.
+
+Every physical claim is recomputed here from the iterate or the result (forces, poses,
+the environment's distances), never read from the solver's residuals.
+"""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+import stocs_pin.sqp as sqp_module
+from stocs_pin.constraints import Complementarity
+from stocs_pin.geometry.sdf import HalfSpace
+from stocs_pin.mpcc import InnerMPCC
+from stocs_pin.problem import Bounds, RigidObject, RobotContact, TrajectoryProblem
+from stocs_pin.sqp import ScholtesOptions, SQPOptions, SQPSolver, Status, pairs_within
+from stocs_pin.stocs import solve, stocs_options_for
+from stocs_pin.tasks import load_builtin
+from stocs_pin.verify import LOADED_GAP_TOLERANCE, Tolerances
+
+SIDE = 0.05
+MASS = 0.3  # not 0.1 kg with a 0.1 m size: W L = 1 would hide a missing scale
+BODY = RigidObject(MASS, [SIDE / 2] * 3, np.eye(3) * MASS * 2 * SIDE**2 / 12, size=SIDE * np.sqrt(3))
+CORNERS = np.array([[0, 0, 0], [SIDE, 0, 0], [0, SIDE, 0], [SIDE, SIDE, 0]], float)
+PUSHER = RobotContact(
+    [[0.025, 0, 0.04], [0.02, 0, 0.025], [0.03, 0, 0.025], [0.025, 0, 0.01]], [[0, 1, 0]] * 4, 1.0
+)
+DT = 0.05
+
+
+def push_problem():
+    start = pin.SE3(np.eye(3), np.array([0.5, 0.5, 0.0]))
+    goal = pin.SE3(np.eye(3), np.array([0.5, 0.6, 0.0]))
+    return TrajectoryProblem(HalfSpace(), BODY, PUSHER, start, goal, n_steps=6, dt=DT,
+                             bounds=Bounds(position=np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])))
+
+
+@pytest.fixture(scope="module")
+def push():
+    pb = push_problem()
+    mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
+    res = SQPSolver(SQPOptions()).solve(mpcc, mpcc.initial_iterate())
+    return pb, mpcc, res
+
+
+def test_default_schedule_is_a_real_homotopy():
+    s = ScholtesOptions()
+    assert s.schedule() == pytest.approx([1e-2, 1e-4, 1e-6])
+    assert s.polish
+    assert ScholtesOptions(eps_initial=1e-2, eps_min=1e-6, reduction=0.1).schedule() == pytest.approx(
+        [1e-2, 1e-3, 1e-4, 1e-5, 1e-6])
+    assert ScholtesOptions(eps_initial=1e-2, eps_min=3e-6, reduction=0.1).schedule()[-1] == 3e-6
+    with pytest.raises(ValueError, match="polish_below"):
+        ScholtesOptions(polish_below=0.0)
+    with pytest.raises(ValueError, match="polish_iterations"):
+        ScholtesOptions(polish_iterations=0)
+
+
+def test_each_complementarity_row_has_eps_in_its_own_units():
+    """Upper bounds ``eps W L`` for (lam_n, s_phi) and ``eps W L / dt`` for the sliding
+    pairs, computed here from the problem's mass, size and dt (not the model's scales)."""
+    pb = push_problem()
+    mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
+    ws = mpcc.new_workspace()
+    it = mpcc.initial_iterate(ws)
+    eps = 3e-5
+    _, cin, lo, hi = mpcc.evaluate(ws, it, eps)
+    rows = mpcc.rows["complementarity"].slice
+    a, b = mpcc.complementarity_pairs()
+    L = mpcc.layout
+    W = MASS * 9.81
+    size = SIDE * np.sqrt(3)
+    n_normal = L.n_points
+    n_sliding = L.n_points * (pb.friction_edges + 1)
+    assert len(a) == n_normal + n_sliding
+    is_normal = np.isin(a, L.point(L.LAM_N))
+    assert is_normal.sum() == n_normal
+    np.testing.assert_allclose(hi[rows][is_normal], eps * W * size, rtol=1e-12)
+    np.testing.assert_allclose(hi[rows][~is_normal], eps * W * size / DT, rtol=1e-12)
+    np.testing.assert_allclose(cin[rows], it.values[a] * it.values[b], rtol=1e-12)
+    # The rows are divided by their unit, so the SQP's tolerance is relative as well.
+    _, in_scale = mpcc.row_scales(ws)
+    np.testing.assert_allclose(in_scale[rows] * hi[rows], eps, rtol=1e-12)
+
+
+def test_converged_products_meet_their_own_rows(push):
+    """Converged at eps_min, every pair ``a b <= (eps_min + tol) s_ab`` with ``s_ab``
+    recomputed from the problem; the distance pairs also independently, from the
+    environment's distance at the solution's world points."""
+    pb, mpcc, res = push
+    assert res.status is Status.CONVERGED, res.message
+    opts = SQPOptions()
+    assert res.eps == opts.scholtes.eps_min
+    L, z = mpcc.layout, res.iterate.values
+    W, size = MASS * 9.81, SIDE * np.sqrt(3)
+    a, b = mpcc.complementarity_pairs()
+    is_normal = np.isin(a, L.point(L.LAM_N))
+    unit = np.where(is_normal, W * size, W * size / DT)
+    assert np.all(z[a] * z[b] <= (opts.scholtes.eps_min + opts.tolerance) * unit)
+    phi = pb.environment.distance(mpcc.world_points(res.iterate))
+    lam_n = z[L.point(L.LAM_N)]
+    assert phi.min() >= -1e-9
+    assert np.max(lam_n * phi) <= Tolerances.from_options(pb, opts).complementarity
+    # True contact: no force above 1 % of the weight across a gap wider than 0.05 mm.
+    loaded = lam_n > 0.01 * W
+    assert loaded.sum() >= 4
+    assert phi[loaded].max() <= LOADED_GAP_TOLERANCE
+
+
+def test_stages_are_warm_started_down_the_schedule(push, monkeypatch):
+    _, _, res = push
+    eps_seen = [g.eps for g in res.log]
+    assert eps_seen[0] == pytest.approx(1e-2)  # the loose start
+    assert all(e2 <= e1 for e1, e2 in zip(eps_seen, eps_seen[1:]))
+    assert {-4.0, -6.0} <= set(np.round(np.log10(eps_seen))) <= {-2.0, -4.0, -6.0}
+    # Each stage starts where the previous one ended (polishing off: stages only).
+    stages = []
+    run_stage = SQPSolver._run_stage
+
+    def recording(self, mpcc, ws, it, eps, tol, run, **kw):
+        out = run_stage(self, mpcc, ws, it, eps, tol, run, **kw)
+        stages.append((eps, it.values.copy(), out[2].values.copy()))
+        return out
+
+    monkeypatch.setattr(SQPSolver, "_run_stage", recording)
+    pb = push_problem()
+    mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
+    out = SQPSolver(SQPOptions(scholtes=ScholtesOptions(polish=False))).solve(mpcc, mpcc.initial_iterate())
+    assert out.status is Status.CONVERGED, out.message
+    assert [e for e, _, _ in stages] == pytest.approx([1e-2, 1e-4, 1e-6])
+    for (_, _, end), (_, start, _) in zip(stages, stages[1:]):
+        np.testing.assert_array_equal(start, end)
+
+
+def test_polishing_pins_exact_contact(push):
+    pb, mpcc, res = push
+    assert res.message.startswith("polished")
+    L, z = mpcc.layout, res.iterate.values
+    phi = pb.environment.distance(mpcc.world_points(res.iterate))
+    lam_n = z[L.point(L.LAM_N)]
+    loaded = lam_n > 0.01 * MASS * 9.81
+    # Pinned gaps: s_phi = 0 held as a bound, phi = s_phi to the SQP's tolerance x size.
+    assert phi[loaded].max() <= 10 * SQPOptions().tolerance * SIDE * np.sqrt(3)
+
+
+def test_pairs_within_compares_with_the_rows_own_eps(push):
+    _, mpcc, res = push
+    eps, tol = 1e-6, 1e-8
+    it = res.iterate.copy()
+    a, b = mpcc.complementarity_pairs()
+    unit = Complementarity.pair_scale(mpcc)
+    it.values[b] = 1.0
+    it.values[a] = (eps + tol) * unit * (1 - 1e-9)
+    assert pairs_within(mpcc, it, eps, tol)
+    j = len(a) - 1  # a sliding pair: its unit is W L / dt, not W L
+    it.values[a[j]] = (eps + tol) * unit[j] * (1 + 1e-6)
+    assert not pairs_within(mpcc, it, eps, tol)
+    it.values[a[j]] = (eps + tol) * MASS * 9.81 * SIDE * np.sqrt(3)  # W L: within W L / dt
+    assert pairs_within(mpcc, it, eps, tol)
+
+
+def test_a_wrong_polishing_guess_is_rejected_and_the_schedule_goes_on(monkeypatch):
+    """Pinning every normal force at zero leaves nothing to carry the weight: the polished
+    problem is infeasible, polishing is rejected, and the homotopy still converges."""
+    def no_support(mpcc, it):
+        mask = np.zeros(mpcc.layout.size, dtype=bool)
+        mask[mpcc.layout.point(mpcc.layout.LAM_N)] = True
+        return mask
+
+    monkeypatch.setattr(SQPSolver, "_polish_mask", staticmethod(no_support))
+    pb = push_problem()
+    mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
+    res = SQPSolver(SQPOptions()).solve(mpcc, mpcc.initial_iterate())
+    assert res.status is Status.CONVERGED, res.message
+    assert not res.message.startswith("polished")
+    assert res.eps == 1e-6 and res.log[-1].eps == pytest.approx(1e-6)
+    lam_n = res.iterate.values[mpcc.layout.point(mpcc.layout.LAM_N)]
+    assert lam_n.sum() > MASS * 9.81  # the rejected zero forces were not kept
+
+
+def stalling_solve(push, monkeypatch, tolerance_factor):
+    """Re-solve the converged push at eps_min with a tolerance ``viol / factor`` and a line
+    search that cannot move (every trial step returns the current iterate)."""
+    pb, mpcc, res = push
+    solver = SQPSolver(SQPOptions())
+    ws = mpcc.new_workspace()
+    mpcc.refresh_frames(ws, res.iterate)
+    _, viol = solver._violation(mpcc, ws, res.iterate, 1e-6)
+    assert viol > 0
+    monkeypatch.setattr(mpcc, "retract", lambda it, d, alpha: it.copy())
+    solver = SQPSolver(SQPOptions(tolerance=viol / tolerance_factor, max_iterations=3))
+    return solver.solve(mpcc, res.iterate, eps_start=1e-6)
+
+
+def test_a_line_search_stalled_near_a_solution_is_its_own_status(push, monkeypatch):
+    out = stalling_solve(push, monkeypatch, 3.0)  # violation within 10x the tolerance
+    assert out.status is Status.STALLED and not out.converged and out.ended_near_solution
+    assert out.message.startswith("stalled within 10x")
+    far = stalling_solve(push, monkeypatch, 30.0)  # 30x the tolerance: not near
+    assert far.status is Status.INFEASIBLE and not far.ended_near_solution
+
+
+def test_stocs_calls_a_stalled_plan_a_success_only_if_the_check_passes(monkeypatch):
+    import stocs_pin.verify as verify_module
+
+    original = SQPSolver.solve
+
+    def stalled(self, *args, **kwargs):
+        res = original(self, *args, **kwargs)
+        if res.status is Status.CONVERGED:
+            res.status, res.message = Status.STALLED, "stalled within 10x the tolerance (test)"
+        return res
+
+    monkeypatch.setattr(SQPSolver, "solve", stalled)
+    task = load_builtin("box_push")
+    result = solve(task.problem, task.points, stocs_options_for(task))
+    assert result.status == "stalled" and result.success
+    assert result.verification["failures"] == []
+    assert "check passed" in result.message
+    # The same stalled plan, with a check that fails: not a success.
+    check = verify_module.check
+
+    def strict(*args, **kwargs):
+        return verify_module.with_tolerances(check(*args, **kwargs), balance_force=0.0)
+
+    monkeypatch.setattr(verify_module, "check", strict)
+    result = solve(task.problem, task.points, stocs_options_for(task))
+    assert not result.success and result.status == verify_module.CHECK_FAILED
+    assert result.message.startswith("stalled") and "balance_force" in result.message
+
+
+def test_builtin_plan_has_no_force_across_a_gap():
+    """box_push end to end: recomputed from the result's world forces, the contact points
+    rebuilt from the poses and cloud indices, and the half-space's exact distance."""
+    task = load_builtin("box_push")
+    result = solve(task.problem, task.points, stocs_options_for(task))
+    assert result.success, result.message
+    weight = task.problem.body.mass * 9.81
+    widest, loaded_count = -np.inf, 0
+    for X, idx, f in zip(result.poses, result.contact_indices, result.contact_forces):
+        p = task.points[idx] @ X.rotation.T + X.translation
+        env = task.problem.environment  # a half-space: phi = n . p - offset, exactly
+        phi = p @ env.normal - env.offset
+        loaded = np.linalg.norm(f, axis=1) > 0.01 * weight
+        loaded_count += loaded.sum()
+        if loaded.any():
+            widest = max(widest, phi[loaded].max())
+    assert loaded_count >= task.problem.n_steps
+    assert widest <= 5e-5, widest
+    assert result.verification["widest_loaded_gap"] == pytest.approx(widest, abs=1e-12)
+    # The same check is part of what makes the plan a success.
+    assert result.verification["tolerances"]["widest_loaded_gap"] == 5e-5

@@ -1,0 +1,96 @@
+#!/usr/bin/env python3
+"""Time and widest loaded gap of STOCS plans, one JSON line per task.
+
+For each built-in task (``--builtin``) and paper task (``--paper``) this solves the task
+with its default options (the TAMVO+SD+TS oracle, the paper tasks' outer-iteration caps)
+and prints the wall time, the status, whether the plan is a success (the solver converged
+and the independent check passed), and the widest gap a contact force above 1 % of the
+weight acts across: recomputed here from the result's world forces and the environment's
+distance at the contact points rebuilt from the poses and the cloud indices (and, where the
+environment has exact mesh distances, on those), not from the solver's numbers.
+
+    python tools/bench_contact_gaps.py [--builtin all|a,b] [--paper a,b] [--models DIR]
+
+The goal of issue 12 is a widest loaded gap of at most 5e-5 m on every task.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's stocs_pin
+
+from stocs_pin.stocs import solve, stocs_options_for  # noqa: E402
+from stocs_pin.tasks import builtin_tasks, load_builtin  # noqa: E402
+
+LOADED_FRACTION = 1e-2
+
+
+def loaded_gaps(problem, result, cloud) -> tuple[float, float, float | None]:
+    """(widest loaded gap on the environment's distance, its force, the same on exact
+    distances or None), from the poses, the cloud indices and the world forces."""
+    env = problem.environment
+    widest, force, widest_exact = 0.0, 0.0, None
+    has_exact = hasattr(env, "evaluate_exact")
+    for X, idx, f in zip(result.poses, result.contact_indices, result.contact_forces):
+        if len(idx) == 0:
+            continue
+        p = cloud[idx] @ X.rotation.T + X.translation
+        loaded = np.linalg.norm(f, axis=1) > LOADED_FRACTION * problem.weight
+        if not loaded.any():
+            continue
+        phi = env.distance(p[loaded])
+        j = int(np.argmax(phi))
+        if phi[j] > widest:
+            widest, force = float(phi[j]), float(np.linalg.norm(f[loaded][j]))
+        if has_exact:
+            phi_x, _ = env.evaluate_exact(p[loaded])
+            widest_exact = max(widest_exact or 0.0, float(phi_x.max()))
+    return widest, force, widest_exact
+
+
+def run(label: str, problem, cloud, options, **kwargs) -> dict:
+    t0 = time.perf_counter()
+    result = solve(problem, cloud, options, **kwargs)
+    wall = time.perf_counter() - t0
+    gap, gap_force, gap_exact = loaded_gaps(problem, result, cloud)
+    failures = list(result.verification.get("failures", []))
+    return dict(task=label, time_s=round(wall, 3), status=result.status, success=bool(result.success),
+                outer=result.outer_iterations, qps=int(sum(i.sqp_iterations for i in result.iterations)),
+                widest_loaded_gap_m=gap, gap_force_N=gap_force, gap_force_of_weight=gap_force / problem.weight,
+                widest_loaded_gap_exact_m=gap_exact, check_failures=failures)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--builtin", default="", help="comma-separated built-in tasks, or 'all'")
+    parser.add_argument("--paper", default="", help="comma-separated paper tasks (stocs_pin.paper)")
+    parser.add_argument("--models", default=None, help="folder of the paper's tasks.json")
+    args = parser.parse_args(argv)
+    names = list(builtin_tasks()) if args.builtin == "all" else [n for n in args.builtin.split(",") if n]
+    for name in names:
+        task = load_builtin(name)
+        row = run(name, task.problem, task.points, stocs_options_for(task), object_mesh=task.mesh,
+                  environment_parts=task.environment_parts)
+        print(json.dumps(row), flush=True)
+    papers = [n for n in args.paper.split(",") if n]
+    if papers:
+        from stocs_pin.paper import DEFAULT_MODELS_DIR, load_paper_tasks
+
+        ptasks = load_paper_tasks(args.models or DEFAULT_MODELS_DIR, papers)
+        for name, pt in ptasks.items():
+            row = run(name, pt.problem, pt.points, pt.stocs_options(), object_mesh=pt.task.mesh,
+                      environment_parts=pt.task.environment_parts)
+            print(json.dumps(row), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
