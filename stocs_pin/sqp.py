@@ -140,6 +140,14 @@ class ScholtesOptions:
         return out
 
 
+#: One stage at eps = 1e-3, no homotopy, no polishing: the relaxation the library used before
+#: the scaled homotopy (the paper's ``lam phi <= 1e-4`` N m is 1.2e-3 here for its 0.1 kg box
+#: 8.7 cm across). Forces of several % of the weight act across mm gaps with it, so a solve
+#: using it must also set ``StocsOptions.loaded_gap_tolerance = inf`` and say why (tests of
+#: other parts of the library on tasks the default homotopy does not solve yet).
+PAPER_SCHOLTES = ScholtesOptions(eps_initial=1e-3, eps_min=1e-3)
+
+
 #: After an elastic QP, the next iteration tries the plain QP again when the elastic
 #: variables are below this fraction of the scaled violation.
 ELASTIC_RETRY_RATIO = 0.5

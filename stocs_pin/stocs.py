@@ -45,6 +45,7 @@ from .oracle import ClosestPoints, OracleOptions, select, support_points
 from .problem import TrajectoryProblem
 from .provenance import Provenance
 from .sqp import IterationLog, SQPOptions, SQPSolver, Status, residuals
+from .verify import LOADED_GAP_TOLERANCE
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +79,11 @@ class StocsOptions:
             points are within ``penetration_tolerance`` (:func:`sinking_test`). Not
             applied when the oracle added nothing.
             Default 1e-2.
+        loaded_gap_tolerance: widest gap, m, that a contact force above 1 % of the weight
+            may act across in a successful plan (:mod:`stocs_pin.verify`). Default
+            ``LOADED_GAP_TOLERANCE`` = 5e-5 (0.05 mm: forces only where the object touches);
+            ``inf`` only reports it, for solves with a looser relaxation than the default
+            (e.g. :data:`~stocs_pin.sqp.PAPER_SCHOLTES`), which must say so.
         verbose: log one line per outer iteration at INFO level.
     """
 
@@ -89,6 +95,7 @@ class StocsOptions:
     penetration_tolerance: float = 1e-3
     support_points: int = 1
     exchange_penetration: float = 1e-2
+    loaded_gap_tolerance: float = LOADED_GAP_TOLERANCE
     verbose: bool = False
 
     def __post_init__(self):
@@ -103,6 +110,8 @@ class StocsOptions:
             raise ValueError(f"inner_iterations_growth must be >= 0, got {self.inner_iterations_growth}")
         if not self.penetration_tolerance > 0:
             raise ValueError(f"penetration_tolerance must be > 0, got {self.penetration_tolerance}")
+        if not self.loaded_gap_tolerance > 0:  # NaN fails too
+            raise ValueError(f"loaded_gap_tolerance must be > 0, got {self.loaded_gap_tolerance}")
 
 
 @dataclass

@@ -101,9 +101,10 @@ class Tolerances:
     """Largest accepted value of each check (see the module docstring for the units).
 
     Build them with :meth:`from_options` from the options the solver used: every default
-    is derived from one solver setting, never written twice, except ``widest_loaded_gap``:
-    ``LOADED_GAP_TOLERANCE`` (no force above 1 % of the weight across a gap wider than
-    0.05 mm), a goal rather than a consequence of the settings (``inf`` reports only);
+    is derived from one solver setting, never written twice; ``widest_loaded_gap`` is
+    ``StocsOptions.loaded_gap_tolerance``, by default ``LOADED_GAP_TOLERANCE`` (no force
+    above 1 % of the weight across a gap wider than 0.05 mm), a goal rather than a
+    consequence of the settings (``inf`` reports only);
     ``mesh_penetration`` defaults to ``penetration``.
     """
 
@@ -154,7 +155,8 @@ class Tolerances:
           scaled row tolerance, and the slack residual of ``s_phi = phi``);
         - dissipation: ``(k + 1)(eps + tol) W V + tol V (k + 2) W_f`` with ``W_f = W +
           f_max`` (the k + 1 relaxed pairs, plus the slack and twist residuals);
-        - widest loaded gap: ``LOADED_GAP_TOLERANCE``;
+        - widest loaded gap: ``StocsOptions.loaded_gap_tolerance`` (default
+          ``LOADED_GAP_TOLERANCE``);
         - bounds: ``eps_abs`` (forces, position) and the twist tolerances (velocities);
         - start/goal: the problem's relaxation plus ``max(tol, eps_abs)`` (rotation rows
           are unscaled, positions are bounds).
@@ -191,7 +193,7 @@ class Tolerances:
             position_bound=eps_abs,
             start_error=problem.start_tolerance + max(tol, eps_abs),
             goal_error=problem.goal_tolerance + max(tol, eps_abs),
-            widest_loaded_gap=LOADED_GAP_TOLERANCE,
+            widest_loaded_gap=opts.loaded_gap_tolerance,
         )
         values.update(overrides)
         return cls(**values)

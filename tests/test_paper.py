@@ -337,11 +337,17 @@ def test_quick_bench_end_to_end(tmp_path):
     rows = list(csv.DictReader((out / "table2.csv").open()))
     assert [r["task"] for r in rows] == ["plane_cube", "plane_sphere"]
     for r in rows:
-        assert r["success"] == "true", r
+        # Issue 12: the rolling sphere does not reach true contact with the default
+        # homotopy yet; the bench must report that as a failure, with the loaded gap.
+        if r["task"] == "plane_sphere" and r["success"] != "true":
+            assert float(r["widest_loaded_gap_m"]) > 5e-5, r
+        else:
+            assert r["success"] == "true", r
+            assert float(r["widest_loaded_gap_m"]) <= 5e-5, r
         assert float(r["penetration_m"]) <= 1e-3
         assert (out / "results" / f"{r['task']}_TAMVO+SD+TS.npz").is_file()
         assert (out / "results" / f"{r['task']}_TAMVO+SD+TS.json").is_file()
-    assert code == 0
+    assert code == (0 if all(r["success"] == "true" for r in rows) else 1)
     text = (out / "tables.md").read_text()
     assert "Table II" in text and "placeholders" in text
 

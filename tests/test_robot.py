@@ -34,8 +34,18 @@ from stocs_pin.robot import (
     solve_ik,
     static_torques,
 )
+from stocs_pin.sqp import PAPER_SCHOLTES, SQPOptions
 from stocs_pin.stocs import solve, stocs_options_for
 from stocs_pin.tasks import EnvironmentPart, TaskError, load_builtin, load_task
+
+
+def loose_options(task):
+    """These tests are about the arm, not about contact quality: the plans use the single
+    loose relaxation (PAPER_SCHOLTES, no loaded-gap goal), because the default homotopy does
+    not reach true contact on box_pivot, sphere_roll and blob_pivot yet (test_homotopy.py
+    and test_stocs.py test that goal)."""
+    return stocs_options_for(task, verbose=False, sqp=SQPOptions(scholtes=PAPER_SCHOLTES),
+                             loaded_gap_tolerance=math.inf)
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +59,7 @@ def solved():
     out = {}
     for name in ("box_push", "box_pivot"):
         task = load_builtin(name)
-        result = solve(task.problem, task.points, stocs_options_for(task, verbose=False))
+        result = solve(task.problem, task.points, loose_options(task))
         assert result.success, f"{name}: STOCS failed ({result.message})"
         out[name] = (task, result)
     return out
@@ -406,7 +416,7 @@ def test_end_to_end_with_base_search(panda, solved, name):
 @pytest.mark.parametrize("name", ["sphere_roll", "box_step", "blob_pivot"])
 def test_other_builtin_tasks_map_at_their_file_base(panda, name):
     task = load_builtin(name)
-    result = solve(task.problem, task.points, stocs_options_for(task, verbose=False))
+    result = solve(task.problem, task.points, loose_options(task))
     assert result.success, result.message
     plan = map_to_robot(result, task, panda)  # the [arm] base of the file
     assert plan.ok, plan.message
@@ -451,7 +461,7 @@ def test_replanning_bounds_the_robot_force_until_the_torques_fit(panda, solved):
     limit, reason = robot_force_limit(first, result, task, weak)
     assert not reason and np.all(limit > 0)
     out = replan_for_robot(
-        result, task, weak, task.arm.base, stocs_options=stocs_options_for(task, verbose=False)
+        result, task, weak, task.arm.base, stocs_options=loose_options(task)
     )
     assert out.success, out.message
     assert out.rounds >= 1 and out.result.success

@@ -157,11 +157,14 @@ def test_elastic_mode_is_left_and_convergence_is_fast_at_the_end():
     pb = hovering_box_problem()
     mpcc, res = solve(pb)
     assert res.status is Status.CONVERGED, res.message
-    modes = [g.qp_mode for g in res.log]
+    # Within the first stage of the homotopy (later stages start with a jump in eps).
+    first = [g for g in res.log if g.eps == res.log[0].eps]
+    modes = [g.qp_mode for g in first]
     assert "elastic" in modes
     assert modes[-3:] == ["plain"] * 3
-    viol = [g.violation for g in res.log[-3:]]
+    viol = [g.violation for g in first[-3:]]
     assert viol[1] <= 0.1 * viol[0] and viol[2] <= 0.1 * viol[1]
+    assert res.log[-1].qp_mode == "plain" and res.eps == 1e-6
     f_res, m_res, _ = physics_residuals(mpcc, res.iterate)
     assert f_res <= 1e-6 and m_res <= 1e-6
 

@@ -233,7 +233,15 @@ def test_tolerances_come_from_the_solver_options():
         eps_initial=1e-3, eps_min=1e-5)))
     tol = Tolerances.from_options(pb, options)
     assert tol.penetration == 2e-3
-    assert 1e-5 < tol.complementarity < 1.01e-5  # eps_min plus the SQP's scaled row tolerance
+    # eps_min is dimensionless: the row is lam_n phi <= eps_min W L, plus the SQP's scaled
+    # row tolerance (tol W L) and the slack residual of s_phi = phi (tol L f_max).
+    W, L = pb.weight, pb.body.size
+    f_max = pb.bounds.force[1]
+    eps_row = 1e-5 * W * L
+    assert W * L != pytest.approx(1.0, rel=0.2)  # else a missing scale would go unnoticed
+    assert tol.complementarity == pytest.approx(eps_row + 1e-8 * L * (W + f_max), rel=1e-12)
+    assert eps_row < tol.complementarity < 1.02 * eps_row  # f_max = 10 N is 7x the weight here
+    assert tol.widest_loaded_gap == 5e-5  # the goal of issue 12, on by default
     assert Tolerances.from_options(pb, options.sqp).complementarity == tol.complementarity
     with pytest.raises(ValueError, match="Tolerances.penetration"):
         replace(tol, penetration=float("nan"))

@@ -83,10 +83,12 @@ def test_force_lines_scale_with_force(box_push):
         magnitudes.append(np.linalg.norm(forces, axis=1))
     lengths, magnitudes = np.concatenate(lengths), np.concatenate(magnitudes)
     ratio = lengths / magnitudes
-    np.testing.assert_allclose(ratio, ratio[0], rtol=1e-4)
+    big = np.argmax(magnitudes)
+    # Endpoints are float32 (~3e-8 m at 0.5 m): lines of small forces are checked in length.
+    np.testing.assert_allclose(lengths, ratio[big] * magnitudes, rtol=1e-4, atol=1e-6)
     robot_max = np.max(np.linalg.norm(result.robot_forces, axis=2))
     # The largest force of the plan is drawn as long as the object's size.
-    assert max(lengths.max(), ratio[0] * robot_max) == pytest.approx(task.problem.body.size, rel=1e-4)
+    assert max(lengths.max(), ratio[big] * robot_max) == pytest.approx(task.problem.body.size, rel=1e-4)
 
 
 def test_half_space_slab_top_is_the_plane(box_push):
