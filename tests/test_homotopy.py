@@ -250,3 +250,28 @@ def test_builtin_plan_has_no_force_across_a_gap():
     assert result.verification["widest_loaded_gap"] == pytest.approx(widest, abs=1e-12)
     # The same check is part of what makes the plan a success.
     assert result.verification["tolerances"]["widest_loaded_gap"] == 5e-5
+
+
+def test_a_failed_tightening_stage_keeps_the_looser_solution(monkeypatch):
+    """When the stage at eps_min fails after the one at 1e-4 converged, the result is that
+    stage's solution, labelled RELAXED (not converged) with its eps."""
+    run_stage = SQPSolver._run_stage
+    ends = {}
+
+    def failing_at_eps_min(self, mpcc, ws, it, eps, tol, run, **kw):
+        if eps <= 1e-6:
+            return Status.INFEASIBLE, "forced failure", it
+        out = run_stage(self, mpcc, ws, it, eps, tol, run, **kw)
+        ends[eps] = out[2].values.copy()
+        return out
+
+    monkeypatch.setattr(SQPSolver, "_run_stage", failing_at_eps_min)
+    pb = push_problem()
+    mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
+    res = SQPSolver(SQPOptions()).solve(mpcc, mpcc.initial_iterate())
+    assert res.status is Status.RELAXED and not res.converged and not res.ended_near_solution
+    assert res.eps == pytest.approx(1e-4)
+    np.testing.assert_array_equal(res.iterate.values, ends[1e-4])
+    assert "converged at eps 1e-04, not at eps 1e-06" in res.message
+    # Its pairs meet the 1e-4 rows, not the 1e-6 ones it was asked for.
+    assert pairs_within(mpcc, res.iterate, 1e-4, SQPOptions().scholtes.stage_tolerance)
