@@ -8,7 +8,6 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-import stocs_pin.sqp as sqp_module
 from stocs_pin.constraints import Complementarity
 from stocs_pin.geometry.sdf import HalfSpace
 from stocs_pin.mpcc import InnerMPCC
