@@ -78,6 +78,13 @@ class StocsOptions:
             points are within ``penetration_tolerance`` (:func:`sinking_test`). Not
             applied when the oracle added nothing.
             Default 1e-2.
+        mesh_refinement: spacing (m) of the object-surface samples (plus the mesh's
+            vertices) checked when the loop converges, if :func:`solve` is given the
+            object mesh. An environment edge can poke between cloud points (sofa_pillow:
+            2.3 mm into the pillow at a 5 mm cloud spacing, 0.06 mm on the cloud): each step
+            whose deepest sample penetrates deeper than ``penetration_tolerance`` (exact
+            distance) gets that sample as a new index point, appended to the cloud
+            (``StocsResult.refined_points``), and the loop goes on. 0 disables. Default 1e-3.
         verbose: log one line per outer iteration at INFO level.
     """
 
@@ -89,6 +96,7 @@ class StocsOptions:
     penetration_tolerance: float = 1e-3
     support_points: int = 1
     exchange_penetration: float = 1e-2
+    mesh_refinement: float = 1e-3
     verbose: bool = False
 
     def __post_init__(self):
@@ -103,6 +111,8 @@ class StocsOptions:
             raise ValueError(f"inner_iterations_growth must be >= 0, got {self.inner_iterations_growth}")
         if not self.penetration_tolerance > 0:
             raise ValueError(f"penetration_tolerance must be > 0, got {self.penetration_tolerance}")
+        if not (np.isfinite(self.mesh_refinement) and self.mesh_refinement >= 0):
+            raise ValueError(f"mesh_refinement must be a spacing >= 0 m (0: off), got {self.mesh_refinement}")
 
 
 @dataclass
@@ -155,6 +165,10 @@ class StocsResult:
     tolerances, failures), or None for a result that was not checked."""
     provenance: Provenance | None = None
     """Task, options, version and commit of the solve (:func:`solve_task` sets it)."""
+    refined_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """Object-frame points the mesh refinement appended to the given cloud
+    (:attr:`StocsOptions.mesh_refinement`); contact indices ``>= len(cloud)`` refer to
+    them: the solver's cloud is ``vstack([cloud, refined_points])``."""
 
     @property
     def poses(self) -> list[pin.SE3]:
@@ -206,6 +220,7 @@ class StocsResult:
             "twists": self.twists,
             "robot_points": self.robot_points,
             "robot_forces": self.robot_forces,
+            "refined_points": np.asarray(self.refined_points, dtype=np.float64).reshape(-1, 3),
         }
         arrays.update(_pack("contact_indices", self.contact_indices))
         arrays.update(_pack("contact_points", self.contact_points, width=3))
@@ -287,6 +302,7 @@ class StocsResult:
             time=summary["time"],
             verification=summary.get("verification"),
             provenance=Provenance.from_dict(prov, str(json_path)) if prov is not None else None,
+            refined_points=d["refined_points"] if "refined_points" in d else np.zeros((0, 3)),
         )
         n = len(result.pose_array)
         if result.pose_array.ndim != 2 or result.pose_array.shape[1] != 7 or n != summary["n_steps"]:
@@ -357,7 +373,11 @@ def solve(
     if not np.all(np.isfinite(cloud)):
         raise ValueError("cloud must be finite")
     t_start = time.perf_counter()
+    n_given = len(cloud)
     closest = ClosestPoints(cloud, problem.environment)
+    refine = _MeshRefinement(object_mesh, problem.environment, opts) \
+        if object_mesh is not None and opts.mesh_refinement > 0 else None
+    refined = False
     T = problem.n_steps
     index_sets = [np.zeros(0, dtype=np.int64) for _ in range(T)]
     mpcc = InnerMPCC(problem, [cloud[i] for i in index_sets])
@@ -382,7 +402,8 @@ def solve(
         new_sets = select(opts.oracle, closest, it.rotations, it.positions, index_sets)
         if opts.support_points and sqp_res is not None and _ended_infeasible(sqp_res):
             new_sets = _add_support_points(opts, problem, mpcc, ws, it, closest, new_sets)
-        grew = any(len(n) > len(o) for n, o in zip(new_sets, index_sets))
+        grew = refined or any(len(n) > len(o) for n, o in zip(new_sets, index_sets))
+        refined = False
         if grew or k == 1:
             new_mpcc = InnerMPCC(problem, [cloud[i] for i in new_sets])
             it, ws = new_mpcc.transfer(mpcc, ws, it)
@@ -420,8 +441,28 @@ def solve(
             log.info("%5d %8.2f %5d %10.2e %10.2e %10.2e %7.2fs", k, e.index_points, e.sqp_iterations,
                      e.penetration, e.complementarity, e.balance, e.time)
         if sqp_res.converged and penetration <= opts.penetration_tolerance:
-            status, message, success = Status.CONVERGED, "converged", True
-            break
+            added = refine.deepest(it) if refine is not None else {}
+            if not added:
+                status, message, success = Status.CONVERGED, "converged", True
+                break
+            # Samples between the cloud points penetrate: they join the cloud and the
+            # index sets of their steps, and the loop goes on.
+            # Like the oracle's time smoothing, each sample also joins the neighbouring
+            # steps' sets (a ridge that pokes in at one step is near at the next).
+            first = len(cloud)
+            cloud = np.vstack([cloud, np.array(list(added.values()))])
+            closest = ClosestPoints(cloud, problem.environment)
+            n_t = opts.oracle.time_smoothing if opts.oracle.kind.time_smoothing else 0
+            extra = [[] for _ in range(T)]
+            for j, t in enumerate(added):
+                for u in range(max(0, t - n_t), min(T, t + n_t + 1)):
+                    extra[u].append(first + j)
+            index_sets = [np.concatenate([s, np.asarray(e, dtype=np.int64)]) for s, e in zip(index_sets, extra)]
+            refined = True
+            if opts.verbose:
+                log.info("      mesh refinement: %d sample(s) deeper than %.1e m added (steps %s)",
+                         len(added), opts.penetration_tolerance, sorted(added))
+            continue
         if not grew and k > 1:
             if sqp_res.converged:
                 status, message = Status.INFEASIBLE, (
@@ -432,7 +473,33 @@ def solve(
                 break
     result = _result(problem, mpcc, ws, it, index_sets, history, logs, closest, success, status, message,
                      time.perf_counter() - t_start, cloud)
-    return _verified(problem, result, cloud, opts, object_mesh, environment_parts)
+    result.refined_points = cloud[n_given:].copy()
+    return _verified(problem, result, cloud[:n_given], opts, object_mesh, environment_parts)
+
+
+class _MeshRefinement:
+    """Dense samples of the object's surface (and its vertices), checked at convergence."""
+
+    def __init__(self, mesh, environment, opts: StocsOptions):
+        from .geometry.pointcloud import sample_surface
+
+        samples = sample_surface(mesh, opts.mesh_refinement, seed=0)
+        self.points = np.ascontiguousarray(np.vstack([mesh.vertices, samples]), dtype=np.float64)
+        self.closest = ClosestPoints(self.points, environment)
+        self.environment = environment
+        self.tolerance = opts.penetration_tolerance
+
+    def deepest(self, it: Iterate) -> dict[int, np.ndarray]:
+        """Per step whose deepest sample is deeper than the tolerance (exact distance, the
+        grid being the broad phase), that sample (object frame)."""
+        phi, index = self.closest(it.rotations, it.positions)
+        out = {}
+        for t in np.flatnonzero(phi < -self.tolerance):  # a few steps
+            y = self.points[index[t]]
+            world = it.rotations[t] @ y + it.positions[t]
+            if self.environment.evaluate_exact(world[None])[0][0] < -self.tolerance:
+                out[int(t)] = y
+        return out
 
 
 def _verified(problem, result: StocsResult, cloud, opts, object_mesh, environment_parts) -> StocsResult:

@@ -1,11 +1,12 @@
 """End-to-end STOCS on mesh environments (baked grids with exact Coal distances for the
 index points): a flat board, a wall, a corner, a shelf. Every claim is checked by the
-independent verify and by exact point-to-mesh distances of the whole cloud."""
+independent verify (which solve_task runs, with the Coal mesh-level check of the object
+mesh against the environment mesh) and by exact point-to-mesh distances of the cloud."""
 
 import numpy as np
 import pytest
 
-from stocs_pin.stocs import solve, stocs_options_for
+from stocs_pin.stocs import solve_task, stocs_options_for
 from stocs_pin.tasks import load_builtin
 from stocs_pin.verify import check
 
@@ -16,7 +17,7 @@ MESH_TASKS = ["box_board", "box_wall", "box_corner", "box_shelf", "cylinder_wall
 def solved(request):
     task = load_builtin(request.param)
     options = stocs_options_for(task)
-    return task, options, solve(task.problem, task.points, options)
+    return task, options, solve_task(task, options)
 
 
 def test_mesh_task_solves_and_the_physics_holds(solved):
@@ -24,22 +25,22 @@ def test_mesh_task_solves_and_the_physics_holds(solved):
     pb = task.problem
     assert all(p.kind == "mesh" for p in task.environment_parts)
     assert result.success, result.message
-    phys = check(pb, result, task.points)
-    # Tolerances are the solver's own: the SQP meets its constraints to sqp.tolerance in
-    # scaled units (force x length for the complementarity products).
-    slack = options.sqp.tolerance * pb.weight * pb.body.size
-    assert phys.penetration <= options.penetration_tolerance, phys
-    assert phys.balance_force <= 1e-6 and phys.balance_torque <= 1e-6, phys
-    assert phys.friction_cone <= 1e-6, phys
-    assert phys.complementarity <= options.sqp.scholtes.eps_min + slack, phys
-    assert phys.start_error <= pb.start_tolerance + 1e-9, phys
-    assert phys.goal_error <= pb.goal_tolerance + 1e-9, phys
+    # The mesh-level check solve_task ran: the object mesh at each planned pose against the
+    # environment mesh, exact Coal distances.
+    assert result.verification["mesh_penetration"] <= options.penetration_tolerance
+    # Recomputed here from the result alone, with the tolerances of the solver's options.
+    phys = check(pb, result, task.points, options)
+    assert phys.passes(), phys.failures()
+    assert phys.penetration <= options.penetration_tolerance
+    assert phys.balance_force <= 1e-6 and phys.balance_torque <= 1e-6
+    assert phys.start_error <= pb.start_tolerance + 1e-9 and phys.goal_error <= pb.goal_tolerance + 1e-9
 
 
 def test_whole_cloud_stays_out_of_the_exact_mesh(solved):
     task, options, result = solved
     env = task.problem.environment
-    world = np.concatenate([task.points @ X.rotation.T + X.translation for X in result.poses])
+    cloud = np.vstack([task.points, result.refined_points])
+    world = np.concatenate([cloud @ X.rotation.T + X.translation for X in result.poses])
     phi, _ = env.evaluate_exact(world)
     assert -phi.min() <= options.penetration_tolerance
     # The grid broad phase and the exact distances agree to a fraction of a cell here.

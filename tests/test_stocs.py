@@ -41,8 +41,10 @@ def test_a_converged_plan_that_fails_the_check_is_not_a_success():
     """box_push converges, but checked against a mesh 10 % larger than the cloud's, the
     object sinks into the table: solve() must call that a failure and say why."""
     task = load_builtin("box_push")
-    result = solve(task.problem, task.points, stocs_options_for(task), object_mesh=task.mesh.scaled(1.1),
-                   environment_parts=task.environment_parts)
+    # Without the mesh refinement, which would otherwise try to lift the cloud onto the
+    # larger mesh's samples.
+    result = solve(task.problem, task.points, stocs_options_for(task, mesh_refinement=0.0),
+                   object_mesh=task.mesh.scaled(1.1), environment_parts=task.environment_parts)
     assert not result.success
     assert result.status == CHECK_FAILED
     assert "mesh_penetration" in result.message
@@ -194,3 +196,29 @@ def test_a_sinking_inner_solve_is_handed_back_to_the_oracle():
     assert paper.iterations[0].sqp_status != "interrupted"
     with pytest.raises(ValueError, match="exchange_penetration"):
         stocs_options_for(task, exchange_penetration=0.0)
+
+
+def test_mesh_refinement_catches_what_a_sparse_cloud_misses():
+    """box_pivot with a 15 mm cloud (67 points): without refinement the box's pivot edge,
+    between cloud points, sinks into the plane and the mesh check fails; with it, the
+    deepest surface samples join the index sets and the plan passes the mesh check."""
+    from stocs_pin.geometry.pointcloud import sample_surface
+    from stocs_pin.verify import check
+
+    task = load_builtin("box_pivot")
+    sparse = sample_surface(task.mesh, 0.015, seed=3)
+    kwargs = dict(object_mesh=task.mesh, environment_parts=task.environment_parts)
+    plain = solve(task.problem, sparse, stocs_options_for(task, mesh_refinement=0.0), **kwargs)
+    assert plain.verification["mesh_penetration"] > 1e-3, plain.verification["mesh_penetration"]
+    assert not plain.success
+    refined = solve(task.problem, sparse, stocs_options_for(task), **kwargs)
+    assert refined.success, refined.message
+    assert len(refined.refined_points) >= 1
+    # The refined points lie on the object's surface, and the independent check, given only
+    # the sparse cloud, rebuilds them from the result and passes at mesh level.
+    _, _, distance, _ = __import__("stocs_pin.paper", fromlist=["x"]).closest_points_on_mesh(
+        task.mesh, refined.refined_points)
+    assert np.all(distance < 1e-9)
+    physics = check(task.problem, refined, sparse, mesh=task.mesh, environment_parts=task.environment_parts)
+    assert physics.passes(), physics.failures()
+    assert physics.mesh.max_penetration <= 1e-3
