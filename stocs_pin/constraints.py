@@ -159,7 +159,7 @@ class Quantities:
     def exact_distances(self):
         """``(phi, grad)`` of the index points (exact where the environment knows how)."""
         if self._phi is None:
-            self._phi = self.model.problem.environment.evaluate_exact(self.model.world_points(self.it))
+            self._phi = self.model.contact_distances(self.model.world_points(self.it))
         return self._phi
 
 

@@ -306,10 +306,16 @@ class InnerMPCC:
             Off by default: on baked grid SDFs the interpolated gradient jumps from cell to
             cell, which makes that problem nonsmooth, and the SQP converges more reliably on
             the frozen-frame model refreshed every iteration.
+        parts: per step, the environment part (an index into
+            ``problem.environment.contact_parts``) each index point is in contact with
+            (default None: every point with the whole environment, the union's minimum
+            distance). The same object point may appear once per part: a box edge
+            in a corner pushes on the floor and on the wall, each contact with its own
+            non-penetration constraint, force, friction pyramid and complementarity.
     """
 
     def __init__(self, problem: TrajectoryProblem, index_points: list[np.ndarray],
-                 frame_derivatives: bool = False):
+                 frame_derivatives: bool = False, parts: list[np.ndarray] | None = None):
         if len(index_points) != problem.n_steps:
             raise ValueError(
                 f"index_points must have one entry per time step ({problem.n_steps}), "
@@ -328,6 +334,17 @@ class InnerMPCC:
             [p.shape[0] for p in pts], problem.n_robot, problem.friction_edges, problem.sliding
         )
         self.points = np.concatenate(pts, axis=0) if pts else np.zeros((0, 3))
+        self.environment_parts = problem.environment.contact_parts
+        n_parts = len(self.environment_parts)
+        self.part: np.ndarray | None = None
+        if parts is not None:
+            if len(parts) != len(pts) or any(len(q) != len(p) for q, p in zip(parts, pts)):
+                raise ValueError("parts must give one environment part per index point and step")
+            self.part = np.concatenate([np.asarray(q, dtype=np.int64).reshape(-1) for q in parts]) \
+                if len(self.points) else np.zeros(0, dtype=np.int64)
+            if len(self.part) and (self.part.min() < 0 or self.part.max() >= n_parts):
+                raise ValueError(f"environment part indices must lie in [0, {n_parts}), got "
+                                 f"{self.part.min()}..{self.part.max()}")
         k = problem.friction_edges
         if problem.robot is not None:
             self.robot_edges = pyramid_edges(problem.robot.normals, k)  # (n_r, k, 3) object frame
@@ -496,7 +513,9 @@ class InnerMPCC:
         local_old = np.arange(Lo.n_points) - first_old[Lo.point_step]
         mapped = first_new[Lo.point_step] + local_old
         if Lo.n_points:
-            if not np.allclose(self.points[mapped], old.points):
+            same_parts = (self.part is None and old.part is None) or (
+                self.part is not None and old.part is not None and np.array_equal(self.part[mapped], old.part))
+            if not np.allclose(self.points[mapped], old.points) or not same_parts:
                 raise ValueError("the new index set must extend the old one by appending points")
             rng = np.arange(Lo.point_size)
             new.values[L.point_base[mapped][:, None] + rng] = it.values[Lo.point_base[:, None] + rng]
@@ -518,12 +537,25 @@ class InnerMPCC:
         R = it.rotations[L.point_step]
         return it.positions[L.point_step] + np.einsum("nij,nj->ni", R, self.points)
 
+    def contact_distances(self, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(phi, grad)`` of each index point (world positions ``world``) to its own
+        environment part, exact where the part knows how (``evaluate_exact``)."""
+        if self.part is None:
+            return self.problem.environment.evaluate_exact(world)
+        phi = np.empty(len(world))
+        grad = np.empty((len(world), 3))
+        for j, part in enumerate(self.environment_parts):  # a handful of parts
+            rows = np.flatnonzero(self.part == j)
+            if len(rows):
+                phi[rows], grad[rows] = part.evaluate_exact(world[rows])
+        return phi, grad
+
     def index_penetration(self, it: Iterate) -> float:
         """Deepest penetration of the index points into the environment at ``it``, m
         (``max(0, -min phi)``; 0 without index points)."""
         if not self.layout.n_points:
             return 0.0
-        return max(0.0, -float(self.problem.environment.evaluate_exact(self.world_points(it))[0].min()))
+        return max(0.0, -float(self.contact_distances(self.world_points(it))[0].min()))
 
     def refresh_frames(self, ws: MPCCWorkspace, it: Iterate) -> None:
         """Re-evaluate each index point's contact normal and pyramid edges at ``it``, in ``ws``."""
@@ -531,7 +563,7 @@ class InnerMPCC:
             return
         env = self.problem.environment
         world = self.world_points(it)
-        _, grad = env.evaluate_exact(world)
+        _, grad = self.contact_distances(world)
         norm = np.linalg.norm(grad, axis=1, keepdims=True)
         bad = norm[:, 0] < 1e-12
         grad = np.where(bad[:, None], np.array([0.0, 0.0, 1.0]), grad / np.maximum(norm, 1e-12))
@@ -539,7 +571,14 @@ class InnerMPCC:
         ws.helper_axis = helper_axes(grad, ws.helper_axis)
         ws.edges = pyramid_edges(grad, self.problem.friction_edges, ws.helper_axis)
         if self.frame_derivatives:
-            hess = env.hessian(world)
+            if self.part is None:
+                hess = env.hessian(world)
+            else:
+                hess = np.zeros((len(world), 3, 3))
+                for j, part in enumerate(self.environment_parts):  # a handful of parts
+                    rows = np.flatnonzero(self.part == j)
+                    if len(rows):
+                        hess[rows] = part.hessian(world[rows])
             hess[bad] = 0.0
             ws.dnormals, ws.dedges = frame_derivatives(grad, np.maximum(norm[:, 0], 1e-12), hess,
                                                        self.problem.friction_edges, ws.helper_axis)
@@ -597,7 +636,7 @@ class InnerMPCC:
         the last is None without sliding."""
         L, pb = self.layout, self.problem
         z = it.values
-        phi = pb.environment.evaluate_exact(self.world_points(it))[0]
+        phi = self.contact_distances(self.world_points(it))[0]
         cone = pb.friction * z[L.point(L.LAM_N)] - z[L.point(L.LAM_F)].sum(axis=1)
         slip = self.slip_definitions(ws, it) if L.sliding else None
         return phi, cone, slip

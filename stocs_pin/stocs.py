@@ -78,6 +78,14 @@ class StocsOptions:
             points are within ``penetration_tolerance`` (:func:`sinking_test`). Not
             applied when the oracle added nothing.
             Default 1e-2.
+        second_contact_reach: an index point is in contact with its nearest environment
+            part and, when the environment has several (``contact_parts``: a union's
+            parts), with each other part it is within this distance of, m; each contact has
+            its own non-penetration constraint, force, pyramid and complementarity, so a box
+            edge in a corner can push on the floor and the wall at once. Contacts are
+            re-expanded at every outer iteration. Default 2e-3 (chosen on box_step;
+            checked on the corner of three primitives in ``tests/test_parts.py``: with the
+            oracle's 1 cm, box_step carried 27 contacts per step and took 1.8x longer).
         mesh_refinement: spacing (m) of the object-surface samples (plus the mesh's
             vertices) checked when the loop converges, if :func:`solve` is given the
             object mesh. An environment edge can poke between cloud points (sofa_pillow:
@@ -96,6 +104,7 @@ class StocsOptions:
     penetration_tolerance: float = 1e-3
     support_points: int = 1
     exchange_penetration: float = 1e-2
+    second_contact_reach: float = 2e-3
     mesh_refinement: float = 1e-3
     verbose: bool = False
 
@@ -111,6 +120,8 @@ class StocsOptions:
             raise ValueError(f"inner_iterations_growth must be >= 0, got {self.inner_iterations_growth}")
         if not self.penetration_tolerance > 0:
             raise ValueError(f"penetration_tolerance must be > 0, got {self.penetration_tolerance}")
+        if not (np.isfinite(self.second_contact_reach) and self.second_contact_reach >= 0):
+            raise ValueError(f"second_contact_reach must be a distance >= 0 m, got {self.second_contact_reach}")
         if not (np.isfinite(self.mesh_refinement) and self.mesh_refinement >= 0):
             raise ValueError(f"mesh_refinement must be a spacing >= 0 m (0: off), got {self.mesh_refinement}")
 
@@ -165,6 +176,10 @@ class StocsResult:
     tolerances, failures), or None for a result that was not checked."""
     provenance: Provenance | None = None
     """Task, options, version and commit of the solve (:func:`solve_task` sets it)."""
+    contact_parts: list[np.ndarray] | None = None
+    """Per step, the environment part (index into ``environment.contact_parts``) of each
+    contact, aligned with ``contact_indices`` (a point may appear once per part); None
+    when every contact is with the whole environment (a single part)."""
     refined_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     """Object-frame points the mesh refinement appended to the given cloud
     (:attr:`StocsOptions.mesh_refinement`); contact indices ``>= len(cloud)`` refer to
@@ -223,6 +238,8 @@ class StocsResult:
             "refined_points": np.asarray(self.refined_points, dtype=np.float64).reshape(-1, 3),
         }
         arrays.update(_pack("contact_indices", self.contact_indices))
+        if self.contact_parts is not None:
+            arrays.update(_pack("contact_parts", self.contact_parts))
         arrays.update(_pack("contact_points", self.contact_points, width=3))
         arrays.update(_pack("contact_forces", self.contact_forces, width=3))
         flat_hist = [idx for outer in self.index_history for idx in outer]
@@ -303,6 +320,7 @@ class StocsResult:
             verification=summary.get("verification"),
             provenance=Provenance.from_dict(prov, str(json_path)) if prov is not None else None,
             refined_points=d["refined_points"] if "refined_points" in d else np.zeros((0, 3)),
+            contact_parts=_unpack("contact_parts", d) if "contact_parts_flat" in d else None,
         )
         n = len(result.pose_array)
         if result.pose_array.ndim != 2 or result.pose_array.shape[1] != 7 or n != summary["n_steps"]:
@@ -380,7 +398,11 @@ def solve(
     refined = False
     T = problem.n_steps
     index_sets = [np.zeros(0, dtype=np.int64) for _ in range(T)]
-    mpcc = InnerMPCC(problem, [cloud[i] for i in index_sets])
+    # Contacts per step, coded ``cloud index * n_parts + part``: with several environment
+    # parts, an index point within reach of two (a floor and a wall) is in contact with both.
+    n_parts = len(problem.environment.contact_parts)
+    contact_sets = [np.zeros(0, dtype=np.int64) for _ in range(T)]
+    mpcc = _inner_problem(problem, cloud, contact_sets, n_parts)
     ws = mpcc.new_workspace()
     it = mpcc.initial_iterate(ws)
     solver = SQPSolver(opts.sqp)
@@ -402,12 +424,13 @@ def solve(
         new_sets = select(opts.oracle, closest, it.rotations, it.positions, index_sets)
         if opts.support_points and sqp_res is not None and _ended_infeasible(sqp_res):
             new_sets = _add_support_points(opts, problem, mpcc, ws, it, closest, new_sets)
-        grew = refined or any(len(n) > len(o) for n, o in zip(new_sets, index_sets))
+        new_contacts = _contacts(problem, cloud, new_sets, contact_sets, it, opts.second_contact_reach)
+        grew = refined or any(len(n) > len(o) for n, o in zip(new_contacts, contact_sets))
         refined = False
         if grew or k == 1:
-            new_mpcc = InnerMPCC(problem, [cloud[i] for i in new_sets])
+            new_mpcc = _inner_problem(problem, cloud, new_contacts, n_parts)
             it, ws = new_mpcc.transfer(mpcc, ws, it)
-            mpcc, index_sets = new_mpcc, new_sets
+            mpcc, index_sets, contact_sets = new_mpcc, new_sets, new_contacts
         history.append([i.copy() for i in index_sets])
         budget = opts.inner_iterations + opts.inner_iterations_growth * (k - 1)
         interrupt = None
@@ -471,10 +494,43 @@ def solve(
             if sqp_res.status is Status.INFEASIBLE:
                 status, message = Status.INFEASIBLE, f"inner problem locally infeasible: {sqp_res.message}"
                 break
-    result = _result(problem, mpcc, ws, it, index_sets, history, logs, closest, success, status, message,
-                     time.perf_counter() - t_start, cloud)
+    result = _result(problem, mpcc, ws, it, [c // n_parts for c in contact_sets], history, logs, closest,
+                     success, status, message, time.perf_counter() - t_start, cloud)
+    if n_parts > 1:
+        result.contact_parts = [c % n_parts for c in contact_sets]
     result.refined_points = cloud[n_given:].copy()
     return _verified(problem, result, cloud[:n_given], opts, object_mesh, environment_parts)
+
+
+def _inner_problem(problem: TrajectoryProblem, cloud: np.ndarray, contact_sets, n_parts: int) -> InnerMPCC:
+    """The inner MPCC of coded contact sets (``cloud index * n_parts + part``)."""
+    points = [cloud[c // n_parts] for c in contact_sets]
+    return InnerMPCC(problem, points, parts=[c % n_parts for c in contact_sets] if n_parts > 1 else None)
+
+
+def _contacts(problem: TrajectoryProblem, cloud: np.ndarray, index_sets, contact_sets, it: Iterate,
+              reach: float) -> list[np.ndarray]:
+    """Extend the coded contacts of each step (by appending) for its index points: each is
+    in contact with its nearest environment part and with every other part within
+    ``reach`` at the current pose. One part: the index sets."""
+    parts = problem.environment.contact_parts
+    n_parts = len(parts)
+    if n_parts == 1:
+        return [np.asarray(s, dtype=np.int64) for s in index_sets]
+    out = []
+    for t, (idx, old) in enumerate(zip(index_sets, contact_sets)):  # a loop over steps
+        idx = np.asarray(idx, dtype=np.int64)
+        if not len(idx):
+            out.append(old)
+            continue
+        world = cloud[idx] @ it.rotations[t].T + it.positions[t]
+        phi = np.stack([part.distance(world) for part in parts], axis=1)  # (n, parts)
+        near = (phi <= reach) | (np.arange(n_parts)[None, :] == phi.argmin(axis=1)[:, None])
+        codes = (idx[:, None] * n_parts + np.arange(n_parts)[None, :])[near]
+        fresh = codes[~np.isin(codes, old)]
+        _, first = np.unique(fresh, return_index=True)
+        out.append(np.concatenate([old, fresh[np.sort(first)]]))
+    return out
 
 
 class _MeshRefinement:

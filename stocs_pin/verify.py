@@ -600,6 +600,24 @@ class PhysicsCheck:
         return out
 
 
+def _contact_distances(env, points: np.ndarray, parts: np.ndarray | None):
+    """Exact distances and normals of contact points to their own environment part (the
+    whole environment when the result names no parts)."""
+    if parts is None:
+        return env.evaluate_exact(points)
+    parts = np.asarray(parts, dtype=np.int64)
+    fields = env.contact_parts
+    if len(parts) != len(points) or (len(parts) and (parts.min() < 0 or parts.max() >= len(fields))):
+        raise ValueError(f"contact parts {parts.tolist()} do not match {len(points)} contacts and "
+                         f"{len(fields)} environment parts")
+    phi, grad = np.empty(len(points)), np.empty((len(points), 3))
+    for j, part in enumerate(fields):  # a handful of parts
+        rows = np.flatnonzero(parts == j)
+        if len(rows):
+            phi[rows], grad[rows] = part.evaluate_exact(points[rows])
+    return phi, grad
+
+
 def check(problem: TrajectoryProblem, result, cloud: np.ndarray, options=None, *, tolerances=None,
           mesh=None, environment_parts=None, chunk: int = 200_000) -> PhysicsCheck:
     """Recompute the physics of ``result`` for ``problem`` and the object's ``cloud``.
@@ -659,6 +677,9 @@ def check(problem: TrajectoryProblem, result, cloud: np.ndarray, options=None, *
     flo, fhi = problem.bounds.force
     cos_k = math.cos(math.pi / k)
     loaded_points = []  # (step, world points, force magnitudes) of the loaded contacts
+    contact_parts = getattr(result, "contact_parts", None)
+    if contact_parts is not None and len(contact_parts) != T:
+        raise ValueError(f"result contact_parts has {len(contact_parts)} steps, expected {T}")
     for t in range(T):  # a loop over time steps; the points inside are vectorised
         idx = np.asarray(result.contact_indices[t], dtype=np.int64)
         f = np.asarray(result.contact_forces[t], dtype=np.float64).reshape(-1, 3)
@@ -676,7 +697,7 @@ def check(problem: TrajectoryProblem, result, cloud: np.ndarray, options=None, *
             else np.inf
         F[t] += f.sum(axis=0)
         M[t] += np.cross(p - com[t], f).sum(axis=0)
-        phi, grad = env.evaluate_exact(p)  # exact distances and normals where the environment has them
+        phi, grad = _contact_distances(env, p, None if contact_parts is None else contact_parts[t])
         n = grad / np.linalg.norm(grad, axis=1, keepdims=True)
         fn, ft = _split(f, n)
         ft_norm = np.linalg.norm(ft, axis=1)

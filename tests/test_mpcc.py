@@ -189,3 +189,41 @@ def test_held_helper_axis_turns_edges_continuously():
         if previous is not None:
             assert np.abs(edges - previous).max() < 5 * (angles[1] - angles[0])
         previous = edges
+
+
+@pytest.mark.parametrize("frame_derivatives", [False, True], ids=["frozen-frames", "moving-frames"])
+def test_jacobians_with_one_contact_per_environment_part(frame_derivatives):
+    """The same object point in contact with two parts of a union (a plane and a ball),
+    each contact with its own distance, normal and force: every row against central
+    differences."""
+    from stocs_pin.geometry.sdf import Union
+
+    rng = np.random.default_rng(11)
+    env = Union([HalfSpace(), Ball([0.0, 0.0, -1.0], 1.0)])
+    pb = random_problem(env, rng)
+    base = [rng.normal(size=(n, 3)) * 0.05 for n in (2, 0, 3, 1)]
+    points = [np.vstack([p, p[:1]]) if len(p) else p for p in base]  # first point twice
+    parts = [np.array([0] * len(p) + [1]) if len(p) else np.zeros(0, int) for p in base]
+    parts = [q[: len(p)] for q, p in zip(parts, points)]
+    mpcc = InnerMPCC(pb, points, frame_derivatives=frame_derivatives, parts=parts)
+    it, ws = random_iterate(mpcc, rng)
+    # Each contact's frame is its own part's: the duplicated point has two normals.
+    world = mpcc.world_points(it)
+    for j, part in enumerate(env.parts):
+        rows = mpcc.part == j
+        np.testing.assert_allclose(ws.normals[rows], part.evaluate(world[rows])[1], atol=1e-12)
+    eps = 1e-3
+    _, J_eq, _, J_in, _, _ = mpcc.linearize(ws, it, eps)
+
+    def rows(step, which):
+        moved = mpcc.retract(it, step, 1.0)
+        frames = ws
+        if frame_derivatives:
+            frames = mpcc.new_workspace()
+            frames.helper_axis = ws.helper_axis.copy()
+            mpcc.refresh_frames(frames, moved)
+        return mpcc.evaluate(frames, moved, eps)[which]
+
+    n = mpcc.layout.size
+    assert relative_error(J_eq.toarray(), central_jacobian(lambda d: rows(d, 0), n)) <= 1e-6
+    assert relative_error(J_in.toarray(), central_jacobian(lambda d: rows(d, 1), n)) <= 1e-6

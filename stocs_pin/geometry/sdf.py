@@ -125,6 +125,13 @@ class SignedDistanceField(abc.ABC):
     def __call__(self, points: np.ndarray) -> np.ndarray:
         return self.distance(points)
 
+    @property
+    def contact_parts(self) -> tuple[SignedDistanceField, ...]:
+        """The parts a contact can be made with, each with its own non-penetration
+        constraint, force and friction pyramid (:class:`~stocs_pin.mpcc.InnerMPCC`): the
+        field itself, or a union's parts."""
+        return (self,)
+
     #: Step of the central differences in :meth:`hessian`, m.
     hessian_step: float = 1e-6
 
@@ -404,6 +411,12 @@ class Union(SignedDistanceField):
     @property
     def lipschitz(self) -> float:
         return max(part.lipschitz for part in self.parts)
+
+    @property
+    def contact_parts(self) -> tuple[SignedDistanceField, ...]:
+        """Every part of the union (nested unions flattened): a point near a floor and a
+        wall gets a contact with each."""
+        return tuple(q for part in self.parts for q in part.contact_parts)
 
     def __repr__(self) -> str:
         return f"Union({list(self.parts)!r})"
