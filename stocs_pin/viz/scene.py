@@ -22,7 +22,9 @@ What is drawn (world frame, m; meshcat's scene root ``/meshcat``):
   in the object frame, visible during its step (orange).
 - robots: :meth:`Scene.add_robot` animates a Pinocchio model (``pin.Model`` + visual
   ``pin.GeometryModel`` + joint trajectory ``q``) with Pinocchio's ``MeshcatVisualizer``
-  on the same visualizer and animation.
+  on the same visualizer and animation; :meth:`Scene.add_arm_plan` does it for an
+  :class:`~stocs_pin.robot.ArmPlan` (``arm/...``, at the plan's base) and frames the camera
+  on the arm and the object.
 
 Animation time: step t is shown at ``t * seconds_per_step`` s (default the plan's ``dt``,
 i.e. real time); meshcat interpolates poses between key frames. In the offline HTML, a
@@ -223,6 +225,7 @@ class Scene:
         # Everything is drawn under one root node, shifted by set_camera so that the
         # camera's orbit centre (the world origin, in this meshcat viewer) is the plan's.
         self.root = self.vis["stocs_pin"]
+        self.object_positions = np.zeros((0, 3))  # world, m (add_object)
         self.vis["/Axes"].set_property("visible", False)
         self.vis["/Grid"].set_property("visible", False)
 
@@ -337,6 +340,7 @@ class Scene:
         node.set_transform(placements[0].homogeneous)
         for t, oMb in enumerate(placements):
             self._frame(t)["object"].set_transform(oMb.homogeneous)
+        self.object_positions = np.array([oMb.translation for oMb in placements])
 
     def add_contacts(self, group: str, points: Sequence[np.ndarray], forces: Sequence[np.ndarray], color: int,
                      force_scale: float, style: SceneStyle | None = None) -> None:
@@ -397,6 +401,61 @@ class Scene:
             viz.viewer = self._frame(t)
             viz.display(q[t])
         viz.viewer = self.root
+
+    def add_arm_plan(self, plan, arm=None, *, frame_camera: bool = True, name: str = "arm") -> None:
+        """Animate an :class:`~stocs_pin.robot.ArmPlan` (its joint path ``plan.q`` at its
+        base ``plan.base``) on this scene's timeline.
+
+        ``arm`` is the :class:`~stocs_pin.robot.Arm` it was mapped onto (default
+        ``Arm.load(plan.robot)``, an example-robot-data name). ``frame_camera`` moves the
+        camera so that the arm over the whole plan and the object's path are in view,
+        looking across the line from the base to the object (the arm beside the object,
+        not in front of it)."""
+        if arm is None:
+            from ..robot import Arm
+
+            arm = Arm.load(plan.robot)
+        if arm.name != plan.robot or arm.tool_frame != plan.tool_frame:
+            raise ValueError(f"the arm plan is for robot {plan.robot!r} (tool {plan.tool_frame!r}), "
+                             f"not {arm.name!r} (tool {arm.tool_frame!r})")
+        model, visual, _ = arm.placed_models(plan.base)
+        self.add_robot(model, visual, plan.q, name=name)
+        if frame_camera:
+            data = model.createData()
+            points = [plan.base.translation]
+            for q in plan.q:  # joint origins (not the universe's: the world origin) and the tool
+                pin.framesForwardKinematics(model, data, q)
+                points += [data.oMi[j].translation.copy() for j in range(1, model.njoints)]
+                points.append(data.oMf[arm.tool_frame_id].translation.copy())
+            self.frame_camera_on(np.vstack([np.array(points), self.object_positions]),
+                                 side_of=plan.base.translation)
+
+    def frame_camera_on(self, points: np.ndarray, side_of: np.ndarray | None = None,
+                        fov_deg: float = 75.0) -> None:
+        """Aim the camera so that every world point in ``points`` (N, 3) is in view: at their
+        bounding box centre, from 1.25 x the distance at which their bounding sphere fills
+        the vertical field of view (meshcat's 75 deg). With ``side_of`` (a world point, e.g.
+        a robot base), the view direction is horizontal-perpendicular to the line from it
+        to the object's path (of the two sides, the one nearer the default view), 25 deg
+        down."""
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        lo, hi = points.min(axis=0), points.max(axis=0)
+        centre = 0.5 * (lo + hi)
+        radius = max(float(np.max(np.linalg.norm(points - centre, axis=1))), 1e-3)
+        direction = np.array([0.45, -0.8, 0.5])
+        if side_of is not None:
+            # Across the line from side_of to the object (the points' centre without one).
+            middle = (0.5 * (self.object_positions.min(axis=0) + self.object_positions.max(axis=0))
+                      if len(self.object_positions) else centre)
+            u = middle[:2] - np.asarray(side_of, dtype=float)[:2]
+            if np.linalg.norm(u) > 1e-9:
+                perp = np.array([-u[1], u[0]]) / np.linalg.norm(u)
+                if perp @ direction[:2] < 0:
+                    perp = -perp
+                direction = np.array([perp[0], perp[1], np.tan(np.radians(25.0))])
+        direction /= np.linalg.norm(direction)
+        distance = 1.25 * radius / np.sin(np.radians(fov_deg) / 2)
+        self.set_camera(centre, distance * direction)
 
     def set_camera(self, target: np.ndarray, offset: np.ndarray) -> None:
         """Orbit the default camera about ``target`` (world, m), looking from
@@ -536,7 +595,7 @@ def scene_for_result(task, result, *, index_iteration: int | None = None, second
     (:class:`~stocs_pin.stocs.StocsResult`): environment, animated object, active
     environment contacts (force above ``force_threshold`` N) and robot contacts with force
     lines, and, with ``index_iteration`` k (1-based outer iteration), that iteration's
-    index points. Call :meth:`Scene.add_robot` for an arm, then :meth:`Scene.html` or
+    index points. Call :meth:`Scene.add_arm_plan` (or :meth:`Scene.add_robot`) for an arm, then :meth:`Scene.html` or
     :meth:`Scene.publish`."""
     style = style or SceneStyle()
     n_steps = len(result.pose_array)
