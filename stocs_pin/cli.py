@@ -211,6 +211,9 @@ def _show_outputs(args, result) -> None:
             print(f"plot        {path}")
     if args.html is not None or args.open:
         scene = scene_for_result(task, result, index_iteration=args.index_points, live=args.open)
+        arm_plan = _show_arm_plan(args, result)
+        if arm_plan is not None:
+            scene.add_arm_plan(arm_plan)
         if args.html is not None:
             print(f"html        {scene.save_html(args.html)} (offline; append #t=SECONDS to pause at a time)")
         if args.open:
@@ -237,6 +240,34 @@ def _show_outputs(args, result) -> None:
             finally:
                 signal.signal(signal.SIGTERM, previous)
                 scene.close()
+
+
+def _show_arm_plan(args, result):
+    """The arm plan to draw: ``--arm``, else ``RESULT_arm.{npz,json}`` next to the result when
+    it exists (what ``solve --robot --out`` and ``robot RESULT`` write), else None. An
+    explicit plan of another result is an error; a found one is skipped with a note."""
+    from .robot import ArmPlan, plan_mismatch
+
+    if args.no_arm:
+        return None
+    if args.arm is not None:
+        path, explicit = Path(args.arm), True
+    else:
+        stem = Path(args.result)
+        stem = stem.with_suffix("") if stem.suffix in (".npz", ".json") else stem
+        path, explicit = stem.with_name(stem.name + "_arm"), False
+        if not (path.with_suffix(".npz").is_file() and path.with_suffix(".json").is_file()):
+            return None
+    plan = ArmPlan.load(path)
+    reason = plan_mismatch(plan, result)
+    if reason is not None:
+        message = f"arm plan {path}: {reason} (not {args.result})"
+        if explicit:
+            raise ValueError(message)
+        print(f"arm         not drawn: {message}")
+        return None
+    print(f"arm         {plan.robot} from {path.with_suffix('.json')} ({'executable' if plan.ok else 'NOT executable'})")
+    return plan
 
 
 def _show(args) -> int:
@@ -299,6 +330,10 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--index-points", type=int, default=None, metavar="K",
                       help="also draw the index points of outer iteration K (1-based)")
     show.add_argument("--table", action="store_true", help="print the per-step table with --html/--plots")
+    show.add_argument("--arm", type=Path, default=None, metavar="ARMPLAN",
+                      help="draw this arm plan (.npz/.json stem) in the scene (default: RESULT_arm next "
+                           "to the result, written by solve --robot --out and robot, when it exists)")
+    show.add_argument("--no-arm", action="store_true", help="do not draw the arm plan found next to the result")
     show.set_defaults(func=_show)
     sub.add_parser("bench", help="reproduce the paper's Table I / II (stocs-pin bench --help)", add_help=False)
     geo = sub.add_parser("geometry", help="load a mesh, sample its surface, print mass properties")

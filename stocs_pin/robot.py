@@ -123,6 +123,7 @@ __all__ = [
     "map_to_robot",
     "patch_frame",
     "patch_wrench",
+    "plan_mismatch",
     "replan_for_robot",
     "robot_force_limit",
     "search_base",
@@ -1214,6 +1215,25 @@ def _check_pair(result, task) -> None:
             f"the result's robot contact points lie {gap:.3g} m from task {name!r}'s "
             f"[robot] points at the result's poses: they do not belong together"
         )
+
+
+def plan_mismatch(plan: ArmPlan, result, tolerance: float = 1e-6) -> str | None:
+    """Why the arm ``plan`` was not mapped from ``result`` (a StocsResult), or None.
+
+    It was when they have the same step count and the tool targets move rigidly
+    with the object: ``oMb_t^-1 * oMtool_t`` (the patch's tool frame in the object frame)
+    is the same at every step, to ``tolerance`` (m, and rad on the rotation)."""
+    T = len(result.pose_array)
+    if len(plan.q) != T or len(plan.targets) != T:
+        return f"the arm plan has {len(plan.q)} steps, the result {T}"
+    bMtool = [oMb.actInv(pin.XYZQUATToSE3(x)) for oMb, x in zip(result.poses, plan.targets)]
+    drift = max(float(np.linalg.norm(pin.log6(bMtool[0].actInv(M)).vector)) for M in bMtool)
+    if drift > tolerance:
+        return (
+            f"its tool targets do not move with the result's object poses (the tool frame in "
+            f"the object frame changes by {drift:.3g} over the plan): it maps another result"
+        )
+    return None
 
 
 def _patch_x(task, options: MappingOptions):
