@@ -87,3 +87,57 @@ def test_exported_plan_renders_and_moves(chromium, tmp_path):
     # Nothing else moved: the sky band (top rows, left of meshcat's controls) is identical.
     sky = (slice(30, 120), slice(0, 400))
     assert np.abs(images[first][sky].astype(float) - images[last][sky].astype(float)).max() <= 2
+
+
+def test_page_with_the_arm_shows_it_where_forward_kinematics_puts_it(chromium, tmp_path):
+    """The Panda mapped from box_push, drawn by Scene.add_arm_plan: against the same page
+    without the arm (same camera), the pixels change along the arm's projected skeleton
+    (base, joint origins, tool frame by Pinocchio FK at the plan's base) and nowhere far
+    from it; the pushed box stays in view."""
+    from PIL import Image
+
+    import pinocchio as pin
+
+    from stocs_pin.robot import Arm, map_to_robot
+
+    task = load_builtin("box_push")
+    result = solve_task(task)
+    assert result.success
+    arm = Arm.load("panda")
+    plan = map_to_robot(result, task, arm)
+    assert plan.ok, plan.message
+    with_arm = scene_for_result(task, result)
+    with_arm.add_arm_plan(plan, arm)
+    without = scene_for_result(task, result)
+    without.set_camera(with_arm.camera_target, with_arm.camera_offset)
+    t = len(result.pose_array) - 1
+    images = {}
+    for key, scene in (("arm", with_arm), ("none", without)):
+        html = scene.save_html(tmp_path / f"{key}.html")
+        png = screenshot(html, scene.time_of_step(t), tmp_path / f"{key}.png", SIZE, chromium=chromium)
+        images[key] = np.asarray(Image.open(png).convert("RGB"))
+    for key, img in images.items():
+        assert img.std() > 10 and len(np.unique(img.reshape(-1, 3), axis=0)) > 100, f"{key} looks blank"
+    camera = CameraView(with_arm.camera_target, with_arm.camera_offset, SIZE)
+    model, data = arm.model, arm.data
+    pin.framesForwardKinematics(model, data, plan.q[t])
+    skeleton = [plan.base.translation]
+    skeleton += [plan.base * data.oMi[j].translation for j in range(1, model.njoints)]
+    skeleton.append(plan.base * data.oMf[arm.tool_frame_id].translation)
+    uv = np.array([camera.pixel(p)[0] for p in skeleton])
+    assert np.all((uv >= 0) & (uv < SIZE)), f"the arm projects outside the view: {uv.round()}"
+    samples = np.concatenate([np.linspace(uv[i], uv[i + 1], 20) for i in range(len(uv) - 1)])
+    changed = np.abs(images["arm"].astype(int) - images["none"].astype(int)).max(axis=2) > 30
+    v, u = np.mgrid[0 : SIZE[1], 0 : SIZE[0]]
+    dist = np.min(np.hypot(u[..., None] - samples[:, 0], v[..., None] - samples[:, 1]), axis=2)
+    near = changed[dist < 20].mean()
+    far = changed[dist > 120].mean()
+    hit = np.mean([changed[int(b) - 5 : int(b) + 5, int(a) - 5 : int(a) + 5].mean() > 0.5 for a, b in samples])
+    assert near > 0.6 and hit > 0.8, f"the arm is not drawn along its skeleton ({near:.2f} near, {hit:.2f} hit)"
+    assert far < 1e-3, f"pixels changed {far:.4f} far from the arm's skeleton"
+    # The box is still seen where the camera puts it (not hidden by the hand).
+    (a, b), depth = camera.pixel(result.pose_array[t, :3])
+    r = max(3, int(0.5 * camera.radius_px(0.5 * float(np.max(task.mesh.extents)), depth)))
+    window = (slice(int(b) - r, int(b) + r), slice(int(a) - r, int(a) + r))
+    blue = _blueness(images["arm"][window]).mean()
+    assert blue > 0.3, f"the box is hidden in the page with the arm ({blue:.2f} of its window blue)"
