@@ -91,7 +91,7 @@ def test_exported_plan_renders_and_moves(chromium, tmp_path):
 
 def test_page_with_the_arm_shows_it_where_forward_kinematics_puts_it(chromium, tmp_path):
     """The Panda mapped from box_push, drawn by Scene.add_arm_plan: against the same page
-    without the arm (same camera), the pixels change along the arm's projected skeleton
+    with the arm's node hidden, the pixels change along the arm's projected skeleton
     (base, joint origins, tool frame by Pinocchio FK at the plan's base) and nowhere far
     from it; the pushed box stays in view."""
     from PIL import Image
@@ -108,8 +108,10 @@ def test_page_with_the_arm_shows_it_where_forward_kinematics_puts_it(chromium, t
     assert plan.ok, plan.message
     with_arm = scene_for_result(task, result)
     with_arm.add_arm_plan(plan, arm)
+    # The same page with the arm's node hidden: same camera, same (wider) table slab.
     without = scene_for_result(task, result)
-    without.set_camera(with_arm.camera_target, with_arm.camera_offset)
+    without.add_arm_plan(plan, arm)
+    without.root["arm"].set_property("visible", False)
     t = len(result.pose_array) - 1
     images = {}
     for key, scene in (("arm", with_arm), ("none", without)):

@@ -226,6 +226,7 @@ class Scene:
         # camera's orbit centre (the world origin, in this meshcat viewer) is the plan's.
         self.root = self.vis["stocs_pin"]
         self.object_positions = np.zeros((0, 3))  # world, m (add_object)
+        self._environment = None
         self.vis["/Axes"].set_property("visible", False)
         self.vis["/Grid"].set_property("visible", False)
 
@@ -265,6 +266,7 @@ class Scene:
         from ..geometry.sdf import Box, Capsule, HalfSpace, Sphere
 
         style = style or SceneStyle()
+        self._environment = (list(parts), around, style)  # redrawn around an arm (add_arm_plan)
         material = g.MeshLambertMaterial(color=ENVIRONMENT_COLOR)
         for i, part in enumerate(parts):
             node = self.root["environment"][f"part_{i}"]
@@ -420,15 +422,20 @@ class Scene:
                              f"not {arm.name!r} (tool {arm.tool_frame!r})")
         model, visual, _ = arm.placed_models(plan.base)
         self.add_robot(model, visual, plan.q, name=name)
+        data = model.createData()
+        points = [plan.base.translation]
+        for q in plan.q:  # joint origins (not the universe's: the world origin) and the tool
+            pin.framesForwardKinematics(model, data, q)
+            points += [data.oMi[j].translation.copy() for j in range(1, model.njoints)]
+            points.append(data.oMf[arm.tool_frame_id].translation.copy())
+        points = np.vstack([np.array(points), self.object_positions])
+        if self._environment is not None:
+            # Half-space slabs extend under the arm's base too (drawn again, same nodes).
+            parts, around, style = self._environment
+            around = points if around is None else np.vstack([np.asarray(around, float), points])
+            self.add_environment(parts, around=around, style=style)
         if frame_camera:
-            data = model.createData()
-            points = [plan.base.translation]
-            for q in plan.q:  # joint origins (not the universe's: the world origin) and the tool
-                pin.framesForwardKinematics(model, data, q)
-                points += [data.oMi[j].translation.copy() for j in range(1, model.njoints)]
-                points.append(data.oMf[arm.tool_frame_id].translation.copy())
-            self.frame_camera_on(np.vstack([np.array(points), self.object_positions]),
-                                 side_of=plan.base.translation)
+            self.frame_camera_on(points, side_of=plan.base.translation)
 
     def frame_camera_on(self, points: np.ndarray, side_of: np.ndarray | None = None,
                         fov_deg: float = 75.0) -> None:
