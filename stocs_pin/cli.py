@@ -266,7 +266,8 @@ def _show_arm_plan(args, result):
             raise ValueError(message)
         print(f"arm         not drawn: {message}")
         return None
-    print(f"arm         {plan.robot} from {path.with_suffix('.json')} ({'executable' if plan.ok else 'NOT executable'})")
+    state = "executable" if plan.ok else "NOT executable"
+    print(f"arm         {plan.robot} from {path.with_suffix('.json')} ({state})")
     return plan
 
 
