@@ -97,6 +97,7 @@ def test_page_with_the_arm_shows_it_where_forward_kinematics_puts_it(chromium, t
     from PIL import Image
 
     import pinocchio as pin
+    from scipy.spatial import cKDTree
 
     from stocs_pin.robot import Arm, map_to_robot
 
@@ -131,7 +132,7 @@ def test_page_with_the_arm_shows_it_where_forward_kinematics_puts_it(chromium, t
     samples = np.concatenate([np.linspace(uv[i], uv[i + 1], 20) for i in range(len(uv) - 1)])
     changed = np.abs(images["arm"].astype(int) - images["none"].astype(int)).max(axis=2) > 30
     v, u = np.mgrid[0 : SIZE[1], 0 : SIZE[0]]
-    dist = np.min(np.hypot(u[..., None] - samples[:, 0], v[..., None] - samples[:, 1]), axis=2)
+    dist = cKDTree(samples).query(np.column_stack([u.ravel(), v.ravel()]))[0].reshape(u.shape)
     near = changed[dist < 20].mean()
     far = changed[dist > 120].mean()
     hit = np.mean([changed[int(b) - 5 : int(b) + 5, int(a) - 5 : int(a) + 5].mean() > 0.5 for a, b in samples])
