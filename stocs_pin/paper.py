@@ -100,7 +100,6 @@ Public API: :func:`load_paper_tasks`, :func:`read_tasks_json`, :class:`PaperTask
 
 from __future__ import annotations
 
-import difflib
 import json
 import math
 import os
@@ -117,9 +116,10 @@ from .geometry.mass import MassProperties, mass_properties
 from .geometry.mesh import MeshError, TriangleMesh, load_mesh
 from .geometry.pointcloud import sample_count, sample_surface
 from .geometry.sdf import HalfSpace, SignedDistanceField
-from .oracle import OracleKind
+from .oracle import OracleKind, OracleOptions
 from .problem import Bounds, RigidObject, RobotContact, TrajectoryProblem
-from .tasks import EnvironmentPart, Task, TaskOracleParameters, clearance
+from .tasks import EnvironmentPart, Task, clearance, rest_placement
+from .validation import QUATERNION_TOLERANCE, array_shape, describe, did_you_mean, is_number, unit_quaternion
 
 __all__ = [
     "DEFAULT_MODELS_DIR",
@@ -160,9 +160,6 @@ PAPER_TABLE_I = {
     OracleKind.TAMVO_SD_TS: 1.0,
 }
 
-#: Tolerance on the norm of the file's quaternions (they are normalised after the check; the
-#: paper's file rounds to 8 digits, which leaves norms up to 1.2e-6 away from 1).
-QUATERNION_TOLERANCE = 1e-5
 #: Smallest penetration tolerance of the start/goal check, m (absorbs round-off).
 MIN_PENETRATION_TOLERANCE = 1e-6
 
@@ -365,14 +362,12 @@ class _Node:
     def __init__(self, label: str, path: str, value: Any, allowed: set[str] | None = None):
         self.label, self.path = label, path
         if not isinstance(value, dict):
-            self.fail(f"{path or 'top level'} must be an object ({{...}}), got {_describe(value)}")
+            self.fail(f"{path or 'top level'} must be an object ({{...}}), got {_json(value)}")
         self.value = value
         if allowed is not None:
             for key in value:
                 if key not in allowed:
-                    hint = difflib.get_close_matches(key, sorted(allowed), n=1)
-                    extra = f" (did you mean '{hint[0]}'?)" if hint else ""
-                    self.fail(f"{self.key(key)} is an unknown key{extra}; allowed: "
+                    self.fail(f"{self.key(key)} is an unknown key{did_you_mean(key, allowed)}; allowed: "
                               f"{', '.join(sorted(allowed))}")
 
     def fail(self, message: str):
@@ -397,19 +392,19 @@ class _Node:
     def string(self, key: str) -> str:
         value = self.raw(key)
         if not isinstance(value, str) or not value.strip():
-            self.fail(f"{self.key(key)} must be a non-empty string, got {_describe(value)}")
+            self.fail(f"{self.key(key)} must be a non-empty string, got {_json(value)}")
         return value
 
     def boolean(self, key: str, default=_MISSING) -> bool:
         value = self.raw(key, default)
         if not isinstance(value, bool):
-            self.fail(f"{self.key(key)} must be true or false, got {_describe(value)}")
+            self.fail(f"{self.key(key)} must be true or false, got {_json(value)}")
         return value
 
     def number(self, key: str, *, positive=False, nonnegative=False, default=_MISSING) -> float:
         value = self.raw(key, default)
-        if not _is_number(value) or not math.isfinite(float(value)):
-            self.fail(f"{self.key(key)} must be a finite number, got {_describe(value)}")
+        if not is_number(value) or not math.isfinite(float(value)):
+            self.fail(f"{self.key(key)} must be a finite number, got {_json(value)}")
         value = float(value)
         if positive and not value > 0:
             self.fail(f"{self.key(key)} must be > 0, got {value:g}")
@@ -421,7 +416,7 @@ class _Node:
         value = self.raw(key)
         if isinstance(value, bool) or not (isinstance(value, int) or
                                            (isinstance(value, float) and value.is_integer())):
-            self.fail(f"{self.key(key)} must be an integer, got {_describe(value)}")
+            self.fail(f"{self.key(key)} must be an integer, got {_json(value)}")
         value = int(value)
         if minimum is not None and value < minimum:
             self.fail(f"{self.key(key)} must be >= {minimum}, got {value}")
@@ -432,11 +427,11 @@ class _Node:
         value = self.raw(key, default)
         if value is default and default is not _MISSING:
             return value
-        actual = _array_shape(value)
+        actual = array_shape(value)
         if (actual is None or len(actual) != len(shape)
                 or any(s not in (-1, a) for s, a in zip(shape, actual)) or 0 in actual):
             want = " x ".join("n" if s == -1 else str(s) for s in shape)
-            got = f"shape {' x '.join(map(str, actual))}" if actual else _describe(value)
+            got = f"shape {' x '.join(map(str, actual))}" if actual else _json(value)
             self.fail(f"{self.key(key)} must be a {want} array of numbers, got {got}")
         arr = np.asarray(value, dtype=np.float64)
         if not np.all(np.isfinite(arr)):
@@ -445,7 +440,7 @@ class _Node:
 
     def scale(self, key: str) -> np.ndarray:
         value = self.raw(key)
-        arr = np.full(3, self.number(key)) if _is_number(value) else self.array(key, (3,))
+        arr = np.full(3, self.number(key)) if is_number(value) else self.array(key, (3,))
         if np.any(arr <= 0):
             self.fail(f"{self.key(key)} must be > 0, got {arr.tolist()}")
         return arr
@@ -454,30 +449,8 @@ class _Node:
         return (base / Path(self.string(key)).expanduser()).resolve()
 
 
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _describe(value) -> str:
-    if value is None:
-        return "null"
-    if isinstance(value, bool):
-        return "a boolean"
-    if isinstance(value, (dict, list)):
-        text = json.dumps(value)
-        return text if len(text) <= 60 else text[:57] + "..."
-    return f"{type(value).__name__} {value!r}"
-
-
-def _array_shape(value) -> tuple[int, ...] | None:
-    if not isinstance(value, list):
-        return None
-    if all(_is_number(v) for v in value):
-        return (len(value),)
-    inner = [_array_shape(v) for v in value]
-    if any(s is None for s in inner) or len(set(inner)) != 1:
-        return None
-    return (len(value),) + inner[0]
+def _json(value) -> str:
+    return describe(value, "json")
 
 
 _TOP_KEYS = {"paper_table_II", "environment", "object", "task", "settings"}
@@ -517,11 +490,11 @@ def read_tasks_json(models_dir: str | os.PathLike) -> tuple[Path, dict[str, Any]
         raise PaperTaskError(f"{path}: cannot be read ({exc})") from None
     if not isinstance(data, dict) or not data:
         raise PaperTaskError(f"{path}: must be a non-empty JSON object of task tables, "
-                             f"got {_describe(data)}")
+                             f"got {_json(data)}")
     for name, table in data.items():
         if not isinstance(table, dict):
             raise PaperTaskError(f"{path}: {name} must be an object (a task table), got "
-                                 f"{_describe(table)}")
+                                 f"{_json(table)}")
     return path, data
 
 
@@ -610,9 +583,7 @@ def load_paper_tasks(
         names = list(names)
         for name in names:
             if name not in data:
-                hint = difflib.get_close_matches(name, list(data), n=1)
-                extra = f" (did you mean '{hint[0]}'?)" if hint else ""
-                raise PaperTaskError(f"{label}: no task named '{name}'{extra}; available: "
+                raise PaperTaskError(f"{label}: no task named '{name}'{did_you_mean(name, data)}; available: "
                                      f"{', '.join(data)}")
     env_cache: dict = {}
     return {name: _load_one(label, folder, name, data[name], env_cache, cache_dir, seed)
@@ -645,11 +616,11 @@ def _load_one(label, folder, name, table, env_cache, cache_dir, seed) -> PaperTa
         st.fail(f"{st.key('force_bounds')} must satisfy 0 <= lower < upper (N), got {force.tolist()}")
     orc = st.child("oracle", _ORACLE_KEYS)
     disturbances = orc.raw("spatial_disturbances")
-    if not isinstance(disturbances, list) or not all(_is_number(v) and v > 0 for v in disturbances):
+    if not isinstance(disturbances, list) or not all(is_number(v) and v > 0 for v in disturbances):
         orc.fail(f"{orc.key('spatial_disturbances')} must be a list of positive numbers, got "
-                 f"{_describe(disturbances)}")
+                 f"{_json(disturbances)}")
     try:
-        oracle = TaskOracleParameters(
+        oracle = OracleOptions(
             d_max=orc.number("active_threshold", positive=True),
             uniqueness=orc.number("uniqueness_threshold", positive=True),
             time_smoothing=orc.integer("time_smoothing_steps", minimum=0),
@@ -819,14 +790,10 @@ def _load_one(label, folder, name, table, env_cache, cache_dir, seed) -> PaperTa
 
 
 def _rest_shift(sdf: SignedDistanceField, points: np.ndarray, pose: pin.SE3) -> np.ndarray:
-    """Object-frame shift along the pose's world z after which ``points`` touch ``sdf``."""
-    shift = np.zeros(3)
-    for _ in range(50):  # exact in one step on a plane; a few on a curved surface
-        gap = clearance(sdf, points + shift, pose)
-        if abs(gap) <= 1e-9:
-            break
-        shift = shift - pose.rotation.T @ np.array([0.0, 0.0, gap])
-    return shift
+    """Object-frame translation of ``points`` that :func:`~stocs_pin.tasks.rest_placement`
+    gives at ``pose`` (moved along the world z until the cloud touches ``sdf``)."""
+    rest = rest_placement(sdf, points, pose)
+    return pose.rotation.T @ (rest.translation - pose.translation)
 
 
 def _fit_stand_in(spec: StandIn, mesh: TriangleMesh, sdf: SignedDistanceField, start: pin.SE3,
@@ -887,12 +854,11 @@ def _read_row(node: _Node) -> PaperRow:
 
 def _read_pose(node: _Node) -> pin.SE3:
     position = node.array("position", (3,))
-    q_wxyz = node.array("quaternion_wxyz", (4,))
-    norm = float(np.linalg.norm(q_wxyz))
-    if not abs(norm - 1.0) <= QUATERNION_TOLERANCE:
+    q_wxyz, norm = unit_quaternion(node.array("quaternion_wxyz", (4,)))
+    if q_wxyz is None:
         node.fail(f"{node.key('quaternion_wxyz')} must be a unit quaternion (w, x, y, z) (norm 1 "
                   f"within {QUATERNION_TOLERANCE:g}), got norm {norm:.9g}")
-    w, x, y, z = q_wxyz / norm
+    w, x, y, z = q_wxyz
     return pin.XYZQUATToSE3(np.array([*position, x, y, z, w]))
 
 

@@ -33,7 +33,7 @@ import os
 import time
 import zipfile
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +48,8 @@ from .sqp import IterationLog, SQPOptions, SQPSolver, Status, residuals
 
 log = logging.getLogger(__name__)
 
+#: ``StocsResult.status`` of a solve stopped by ``StocsOptions.time_limit``.
+TIME_LIMIT = "time_limit"
 RESULT_FORMAT = "stocs_pin.result/2"
 #: Formats :meth:`StocsResult.load` reads. /1 lacks the per-QP logs and the provenance
 #: (they load empty / None).
@@ -78,6 +80,10 @@ class StocsOptions:
             points are within ``penetration_tolerance`` (:func:`sinking_test`). Not
             applied when the oracle added nothing.
             Default 1e-2.
+        time_limit: wall-clock budget of the loop, s, or None (no limit, the default). It
+            is checked after every accepted SQP step (through the SQP ``interrupt`` hook)
+            and after every outer iteration; a solve that reaches it stops with status
+            ``"time_limit"`` (never a success) and the plan of its last iterate, checked.
         verbose: log one line per outer iteration at INFO level.
     """
 
@@ -89,6 +95,7 @@ class StocsOptions:
     penetration_tolerance: float = 1e-3
     support_points: int = 1
     exchange_penetration: float = 1e-2
+    time_limit: float | None = None
     verbose: bool = False
 
     def __post_init__(self):
@@ -103,6 +110,8 @@ class StocsOptions:
             raise ValueError(f"inner_iterations_growth must be >= 0, got {self.inner_iterations_growth}")
         if not self.penetration_tolerance > 0:
             raise ValueError(f"penetration_tolerance must be > 0, got {self.penetration_tolerance}")
+        if self.time_limit is not None and not self.time_limit > 0:
+            raise ValueError(f"time_limit must be > 0 s or None, got {self.time_limit}")
 
 
 @dataclass
@@ -317,11 +326,7 @@ def stocs_options_for(task, kind=None, **overrides) -> StocsOptions:
     """Options for a loaded :class:`~stocs_pin.tasks.Task`, with its oracle parameters."""
     from .oracle import OracleKind
 
-    o = task.oracle
-    oracle = OracleOptions(
-        kind=kind or OracleKind.TAMVO_SD_TS, d_max=o.d_max, uniqueness=o.uniqueness,
-        time_smoothing=o.time_smoothing, spatial_disturbances=o.spatial_disturbances,
-    )
+    oracle = replace(task.oracle, kind=kind or OracleKind.TAMVO_SD_TS)
     return StocsOptions(oracle=oracle, **overrides)
 
 
@@ -367,7 +372,7 @@ def solve(
     history: list[list[np.ndarray]] = []
     logs: list[OuterIterationLog] = []
     status, message, success = Status.ITERATION_LIMIT, "outer iteration limit reached", False
-    sqp_res = None
+    sqp_res, timed_out = None, None
     # Where the environment's gradient is reliable at any depth (the half-space), a sinking
     # step itself is handed back: its deepest points are the most telling. Elsewhere it is
     # shortened to stay within the limit, so that no cloud point is carried past a medial
@@ -399,6 +404,7 @@ def solve(
         # stay closed (the linearised complementarity pins them): that first plain QP
         # is infeasible, and proving it costs proxsuite its iteration cap.
         start_elastic = bool(grew and k > 1 and mpcc.index_penetration(it) > 0.0)
+        interrupt = _with_deadline(interrupt, t_start, opts.time_limit)
         sqp_res = solver.solve(mpcc, it, workspace=ws, max_iterations=budget, interrupt=interrupt,
                                shorten_interrupted=shorten_sinking, start_elastic=start_elastic)
         if sqp_res.status is Status.NUMERICAL_FAILURE:
@@ -422,6 +428,9 @@ def solve(
         if sqp_res.converged and penetration <= opts.penetration_tolerance:
             status, message, success = Status.CONVERGED, "converged", True
             break
+        if opts.time_limit is not None and time.perf_counter() - t_start > opts.time_limit:
+            timed_out = f"time limit of {opts.time_limit:g} s reached after {k} outer iterations"
+            break
         if not grew and k > 1:
             if sqp_res.converged:
                 status, message = Status.INFEASIBLE, (
@@ -432,6 +441,8 @@ def solve(
                 break
     result = _result(problem, mpcc, ws, it, index_sets, history, logs, closest, success, status, message,
                      time.perf_counter() - t_start, cloud)
+    if timed_out:
+        result.status, result.message = TIME_LIMIT, timed_out
     return _verified(problem, result, cloud, opts, object_mesh, environment_parts)
 
 
@@ -457,6 +468,19 @@ def solve_task(task, options: StocsOptions | None = None,
                    environment_parts=task.environment_parts, progress=progress)
     result.provenance = Provenance.of(task, opts)
     return result
+
+
+def _with_deadline(interrupt, t_start: float, time_limit: float | None):
+    """``interrupt`` that also stops the inner solve once ``time_limit`` s have passed."""
+    if time_limit is None:
+        return interrupt
+
+    def timed(x: Iterate) -> str | None:
+        if time.perf_counter() - t_start > time_limit:
+            return f"time limit of {time_limit:g} s reached"
+        return interrupt(x) if interrupt is not None else None
+
+    return timed
 
 
 def sinking_test(closest: ClosestPoints, mpcc: InnerMPCC, limit: float, start_depth: float,

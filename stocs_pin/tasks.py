@@ -60,7 +60,7 @@ Schema (SI units: m, kg, s, N, rad; all paths relative to the task file)
     [start]                            # required; same keys for [goal]
     position = [x, y, z]               # world position of the object frame origin
     quaternion_xyzw = [x, y, z, w]     # exactly one of quaternion_xyzw (Pinocchio order)
-    # quaternion_wxyz = [w, x, y, z]   # ... or quaternion_wxyz (converted); unit norm (1e-6)
+    # quaternion_wxyz = [w, x, y, z]   # ... or quaternion_wxyz (converted); unit norm (1e-5)
 
     [settings]                         # optional; defaults shown
     n_steps = 11; dt = 0.1; friction = 1.0; friction_edges = 6
@@ -73,7 +73,7 @@ Schema (SI units: m, kg, s, N, rad; all paths relative to the task file)
     angular_velocity = 3.141592653589793
     force = [0, 10]
 
-    [oracle]                           # optional; see TaskOracleParameters
+    [oracle]                           # optional; an OracleOptions (stocs_pin.oracle)
     d_max = 1e-2; uniqueness = 1e-3; time_smoothing = 1; spatial_disturbances = [1e-2]
 
 Unknown keys or tables are errors at every level (with a "did you mean" hint).
@@ -88,14 +88,14 @@ environment's signed distance on the object's point cloud at the pose must be at
 ``-max(tolerance, 1e-6)`` m, with ``tolerance`` the pose's ``start_tolerance`` /
 ``goal_tolerance`` (the solver may move the pose by that much).
 
-Public API: :func:`load_task`, :class:`Task`, :class:`TaskOracleParameters`,
+Public API: :func:`load_task`, :class:`Task`, :data:`TaskOracleParameters` (an alias of
+:class:`~stocs_pin.oracle.OracleOptions`),
 :class:`EnvironmentPart`, :class:`TaskError`, :func:`builtin_tasks`, :func:`load_builtin`,
 :func:`clearance` and :func:`rest_placement` (used to write the built-in tasks' poses).
 """
 
 from __future__ import annotations
 
-import difflib
 import math
 import os
 import sys
@@ -110,7 +110,9 @@ from .geometry.mass import mass_properties
 from .geometry.mesh import MeshError, TriangleMesh, load_mesh
 from .geometry.pointcloud import load_point_cloud, sample_surface
 from .geometry.sdf import Box, Capsule, HalfSpace, SignedDistanceField, Sphere, Union
+from .oracle import OracleOptions
 from .problem import GRAVITY, Bounds, RigidObject, RobotContact, TrajectoryProblem
+from .validation import QUATERNION_TOLERANCE, array_shape, describe, did_you_mean, is_number, unit_quaternion
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -147,8 +149,6 @@ MODELS_DIR = _models_dir()
 #: Folder of the built-in task files.
 TASKS_DIR = MODELS_DIR / "tasks"
 
-#: Relative tolerance on the quaternion norm.
-QUATERNION_TOLERANCE = 1e-6
 #: Smallest penetration tolerance of the start/goal check, m (absorbs round-off).
 MIN_PENETRATION_TOLERANCE = 1e-6
 #: Largest distance of a robot contact point from the object's mesh surface, m.
@@ -162,39 +162,12 @@ class TaskError(ValueError):
     """A task file is missing, unreadable or invalid; the message names the file and key."""
 
 
-@dataclass(frozen=True)
-class TaskOracleParameters:
-    """Per-task parameters of the contact oracle (Alg. 2 of the paper).
-
-    Attributes:
-        d_max: maximal object-environment distance ``d*_max`` for a point to be added, m, > 0.
-        uniqueness: contact uniqueness threshold ``epsilon``: points closer than this to an
-            index point already in the set are not added again, m, > 0.
-        time_smoothing: time smoothing steps ``n_t`` (0 disables time smoothing), int >= 0.
-        spatial_disturbances: disturbance magnitudes ``N_s`` applied to each of the six pose
-            coordinates in both directions (m for translation, rad for rotation), each > 0;
-            empty disables spatial disturbance.
-    """
-
-    d_max: float = 1e-2
-    uniqueness: float = 1e-3
-    time_smoothing: int = 1
-    spatial_disturbances: tuple[float, ...] = (1e-2,)
-
-    def __post_init__(self):
-        for name in ("d_max", "uniqueness"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not (np.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive length in m, got {value!r}")
-            object.__setattr__(self, name, float(value))
-        ts = self.time_smoothing
-        if isinstance(ts, bool) or int(ts) != ts or ts < 0:
-            raise ValueError(f"time_smoothing must be an integer >= 0, got {ts!r}")
-        object.__setattr__(self, "time_smoothing", int(ts))
-        disturbances = tuple(float(v) for v in self.spatial_disturbances)
-        if not all(np.isfinite(v) and v > 0 for v in disturbances):
-            raise ValueError(f"spatial_disturbances must all be > 0, got {list(disturbances)}")
-        object.__setattr__(self, "spatial_disturbances", disturbances)
+#: The task's ``[oracle]`` table is an :class:`~stocs_pin.oracle.OracleOptions` (its
+#: ``d_max``, ``uniqueness``, ``time_smoothing``, ``spatial_disturbances``; the readers
+#: check that each is > 0 / >= 0 and name the key). Its ``kind`` is not a task property:
+#: :func:`~stocs_pin.stocs.stocs_options_for` replaces it by the oracle of the solve. This
+#: name is kept for code written against the former separate type.
+TaskOracleParameters = OracleOptions
 
 
 @dataclass(frozen=True, eq=False)
@@ -242,7 +215,8 @@ class Task:
         points: (n, 3) contact-candidate point cloud in the object frame, m (sampled from
             the mesh with the file's resolution and seed, or loaded from the file).
         mesh: the object mesh in the object frame (scaled), or None for a point-cloud object.
-        oracle: per-task oracle parameters.
+        oracle: per-task oracle parameters (:class:`~stocs_pin.oracle.OracleOptions`; its
+            ``kind`` is the default, the solve chooses the oracle).
         environment_parts: the parts whose union is ``problem.environment``, in file order.
         arm: the ``[arm]`` table, or None.
     """
@@ -253,7 +227,7 @@ class Task:
     problem: TrajectoryProblem
     points: np.ndarray
     mesh: TriangleMesh | None
-    oracle: TaskOracleParameters = field(default_factory=TaskOracleParameters)
+    oracle: OracleOptions = field(default_factory=OracleOptions)
     environment_parts: tuple[EnvironmentPart, ...] = ()
     arm: TaskArm | None = None
 
@@ -328,10 +302,9 @@ class _Reader:
     def check_keys(self, allowed: set[str]) -> None:
         for key in self.table:
             if key not in allowed:
-                hint = difflib.get_close_matches(key, sorted(allowed), n=1)
-                extra = f" (did you mean '{hint[0]}'?)" if hint else ""
                 self.fail(
-                    f"{self.where} unknown key '{key}'{extra}; allowed: {', '.join(sorted(allowed))}"
+                    f"{self.where} unknown key '{key}'{did_you_mean(key, allowed)}; allowed: "
+                    f"{', '.join(sorted(allowed))}"
                 )
 
     def has(self, key: str) -> bool:
@@ -377,7 +350,7 @@ class _Reader:
         unit: str = "",
     ) -> float:
         value = self._get(key, default)
-        if not _is_number(value):
+        if not is_number(value):
             self.key_error(key, f"must be a number, got {_type_name(value)}")
         value = float(value)
         unit = f" {unit}" if unit else ""
@@ -395,9 +368,9 @@ class _Reader:
         value = self._get(key, default)
         if value is default and not (key in self.table):
             return value
-        actual = _array_shape(value)
+        actual = array_shape(value)
         if actual is None:
-            self.key_error(key, f"must be {_shape_phrase(shape)}, got {_describe(value)}")
+            self.key_error(key, f"must be {_shape_phrase(shape)}, got {describe(value)}")
         if len(shape) == 1 and len(actual) == 1 and shape[0] != -1 and actual[0] != shape[0]:
             self.key_error(key, f"must have {shape[0]} entries, got {actual[0]}")
         if len(actual) != len(shape) or any(s not in (-1, a) for s, a in zip(shape, actual)):
@@ -412,8 +385,8 @@ class _Reader:
     def number_list(self, key: str, default=_MISSING) -> list[float]:
         """A (possibly empty) list of finite numbers."""
         value = self._get(key, default)
-        if not isinstance(value, list) or not all(_is_number(v) for v in value):
-            self.key_error(key, f"must be a list of numbers, got {_describe(value)}")
+        if not isinstance(value, list) or not all(is_number(v) for v in value):
+            self.key_error(key, f"must be a list of numbers, got {describe(value)}")
         out = [float(v) for v in value]
         if not all(math.isfinite(v) for v in out):
             self.key_error(key, f"must be finite, got {out}")
@@ -442,15 +415,13 @@ class _Reader:
                 )
             return None
         key = given[0]
-        q = self.array(key, (4,))
-        norm = float(np.linalg.norm(q))
-        if not abs(norm - 1.0) <= QUATERNION_TOLERANCE:
+        q, norm = unit_quaternion(self.array(key, (4,)))
+        if q is None:
             self.key_error(
                 key,
                 f"must be a unit quaternion (norm 1 within {QUATERNION_TOLERANCE:g}), "
                 f"got norm {norm:.9g}",
             )
-        q = q / norm
         return q if key == "quaternion_xyzw" else np.array([q[1], q[2], q[3], q[0]])
 
     def placement(self, required_orientation: bool = True) -> pin.SE3:
@@ -461,40 +432,8 @@ class _Reader:
         return pin.XYZQUATToSE3(np.concatenate([position, quat]))
 
 
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
 def _type_name(value) -> str:
-    if isinstance(value, bool):
-        return "a boolean"
-    if isinstance(value, dict):
-        return "a table"
-    if isinstance(value, list):
-        return "an array"
-    kind = type(value).__name__
-    article = "an" if kind[0] in "aeiou" else "a"
-    return f"{article} {kind} ({value!r})"
-
-
-def _describe(value) -> str:
-    if isinstance(value, list):
-        return f"{value!r}"
-    return _type_name(value)
-
-
-def _array_shape(value) -> tuple[int, ...] | None:
-    """Shape of a rectangular nested list of numbers (a bare number is not an array)."""
-    if not isinstance(value, list):
-        return None
-    if all(_is_number(v) for v in value):
-        return (len(value),)
-    if not all(isinstance(v, list) for v in value):
-        return None
-    inner = [_array_shape(v) for v in value]
-    if any(s is None for s in inner) or len(set(inner)) != 1:
-        return None
-    return (len(value),) + inner[0]
+    return describe(value, "toml", lists=False)
 
 
 def _shape_phrase(shape: tuple) -> str:
@@ -530,7 +469,7 @@ def _scale(reader: _Reader) -> float | np.ndarray:
     if not reader.has("scale"):
         return 1.0
     value = reader.table["scale"]
-    if _is_number(value):
+    if is_number(value):
         s = np.full(3, reader.number("scale"))
     else:
         s = reader.array("scale", (3,))
@@ -604,7 +543,7 @@ def _read_environment(label: str, value, base: Path, cache_dir) -> tuple[Environ
     if not isinstance(value, list) or not value:
         raise TaskError(
             f"{label}: [[environment]] must be one or more tables "
-            f"([[environment]] headers), got {_describe(value)}"
+            f"([[environment]] headers), got {describe(value)}"
         )
     parts = []
     for index, table in enumerate(value, start=1):
@@ -735,7 +674,7 @@ def _read_force_limit(reader: _Reader, n_steps: int, bounds: Bounds):
     if not reader.has("force_limit"):
         return None
     value = reader.table["force_limit"]
-    limit = np.full(n_steps, reader.number("force_limit")) if _is_number(value) else reader.array(
+    limit = np.full(n_steps, reader.number("force_limit")) if is_number(value) else reader.array(
         "force_limit", (n_steps,))
     if np.any(limit <= 0) or np.any(limit < bounds.force[0]):
         reader.key_error("force_limit", f"must be > 0 and >= [bounds] force lower {bounds.force[0]} N, "
@@ -784,12 +723,12 @@ def _read_bounds(reader: _Reader) -> Bounds:
     return Bounds(**kwargs)
 
 
-def _read_oracle(reader: _Reader) -> TaskOracleParameters:
-    default = TaskOracleParameters()
+def _read_oracle(reader: _Reader) -> OracleOptions:
+    default = OracleOptions()
     disturbances = reader.number_list("spatial_disturbances", list(default.spatial_disturbances))
     if any(v <= 0 for v in disturbances):
         reader.key_error("spatial_disturbances", f"must all be > 0, got {disturbances}")
-    return TaskOracleParameters(
+    return OracleOptions(
         d_max=reader.number("d_max", default.d_max, positive=True, unit="m"),
         uniqueness=reader.number("uniqueness", default.uniqueness, positive=True, unit="m"),
         time_smoothing=reader.integer("time_smoothing", default.time_smoothing, minimum=0),
@@ -930,9 +869,7 @@ def load_builtin(name: str, **kwargs) -> Task:
     """Load the built-in task ``name`` (a key of :func:`builtin_tasks`)."""
     tasks = builtin_tasks()
     if name not in tasks:
-        hint = difflib.get_close_matches(name, list(tasks), n=1)
-        extra = f" (did you mean '{hint[0]}'?)" if hint else ""
         raise TaskError(
-            f"unknown built-in task {name!r}{extra}; available: {', '.join(tasks) or 'none'}"
+            f"unknown built-in task {name!r}{did_you_mean(name, tasks)}; available: {', '.join(tasks) or 'none'}"
         )
     return load_task(tasks[name], **kwargs)
