@@ -40,12 +40,12 @@ def _geometry(args) -> int:
     return 0
 
 
-def _load_task(spec: str):
+def _load_task(spec: str, seed: int | None = None):
     from .tasks import builtin_tasks, load_builtin, load_task
 
     if spec in builtin_tasks():
-        return load_builtin(spec)
-    return load_task(spec)
+        return load_builtin(spec, seed=seed)
+    return load_task(spec, seed=seed)
 
 
 def _solve(args) -> int:
@@ -53,10 +53,16 @@ def _solve(args) -> int:
     from .progress import SolveProgress
     from .stocs import solve_task, stocs_options_for
 
-    task = _load_task(args.task)
-    options = stocs_options_for(task, OracleKind.parse(args.oracle), verbose=not args.quiet)
+    task = _load_task(args.task, seed=args.seed)
+    limits = {"time_limit": args.time_limit}
+    if args.max_outer is not None:
+        limits["max_outer_iterations"] = args.max_outer
+    options = stocs_options_for(task, OracleKind.parse(args.oracle), verbose=not args.quiet, **limits)
     if not args.quiet:
-        print(f"{task.name}: {task.n_points} points, T = {task.problem.n_steps}, oracle {args.oracle}")
+        seed = f", seed {task.seed}" if task.seed is not None else ""
+        limit = f", time limit {args.time_limit:g} s" if args.time_limit is not None else ""
+        print(f"{task.name}: {task.n_points} points{seed}, T = {task.problem.n_steps}, oracle "
+              f"{args.oracle}, at most {options.max_outer_iterations} outer iterations{limit}")
     with SolveProgress(task.name, enabled=None if not args.quiet else False) as progress:
         result = solve_task(task, options, progress=progress)
     _print_summary(result)
@@ -180,14 +186,15 @@ def _result_task(args, result):
     from .tasks import builtin_tasks
 
     prov = result.provenance
+    seed = prov.task_seed if prov is not None else None  # the cloud the result was solved on
     if args.task is not None:
-        task = _load_task(args.task)
+        task = _load_task(args.task, seed=seed)
     elif prov is None:
         raise ValueError(f"{args.result}: a stocs_pin.result/1 file names no task: pass --task TASK")
     elif prov.task_source and Path(prov.task_source).is_file():
-        task = _load_task(prov.task_source)
+        task = _load_task(prov.task_source, seed=seed)
     elif prov.task_name in builtin_tasks():
-        task = _load_task(prov.task_name)
+        task = _load_task(prov.task_name, seed=seed)
     else:
         raise ValueError(f"{args.result}: its task {prov.task_name!r} ({prov.task_source}) is not found: "
                          f"pass --task TASK")
@@ -262,22 +269,69 @@ def _show(args) -> int:
     return 0
 
 
+def _positive(kind):
+    """argparse type: a number of ``kind`` > 0 (a usage error, exit code 2, otherwise)."""
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {kind.__name__}, got {text!r}") from None
+        if not (value > 0 and np.isfinite(value)):
+            raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+        return value
+
+    parse.__name__ = f"positive {kind.__name__}"
+    return parse
+
+
+def _nonnegative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _verbosity_flags(parser, after_command: bool) -> None:
+    """-v / -q, accepted before the subcommand and after it (``stocs-pin solve X -q``);
+    :func:`main` adds up both places."""
+    suffix = "_after" if after_command else ""
+    parser.add_argument("-v", "--verbose", action="count", default=0, dest="verbose" + suffix,
+                        help="more output (repeatable)")
+    parser.add_argument("-q", "--quiet", action="store_true", dest="quiet" + suffix, help="only errors")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="stocs-pin",
         description="Contact-rich manipulation planning with STOCS on Pinocchio, Coal and proxsuite.",
     )
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more output (repeatable)")
-    parser.add_argument("-q", "--quiet", action="store_true", help="only errors")
+    _verbosity_flags(parser, after_command=False)
+    common = argparse.ArgumentParser(add_help=False)
+    _verbosity_flags(common, after_command=True)
     sub = parser.add_subparsers(dest="command", required=True)
-    sol = sub.add_parser("solve", help="plan a task (a TOML file or a built-in task name)")
+    sol = sub.add_parser("solve", help="plan a task (a TOML file or a built-in task name)", parents=[common],
+                         epilog="exit codes: 0 a successful plan (converged and the independent "
+                                "check passed), 1 not (including status time_limit), 2 bad input, "
+                                "3 the arm cannot execute the plan")
     sol.add_argument("task", help="task file, or a built-in name (box_push, box_pivot, ...)")
     sol.add_argument("--oracle", default="TAMVO+SD+TS",
                      help="MVO, TAMVO, TAMVO+SD, TAMVO+TS, TAMVO+SD+TS (default) or ALL")
     sol.add_argument("--out", type=Path, default=None, help="folder for the result (.npz + .json)")
+    sol.add_argument("--time-limit", type=_positive(float), default=None, metavar="SECONDS",
+                     help="wall-clock budget of the solve, s: it then stops with status time_limit "
+                          "(exit code 1) and reports its last plan, checked (default: none)")
+    sol.add_argument("--max-outer", type=_positive(int), default=None, metavar="N",
+                     help="outer iteration cap (default: StocsOptions' 20)")
+    sol.add_argument("--seed", type=_nonnegative_int, default=None, metavar="N",
+                     help="point-cloud sampling seed, replacing the task file's [object] seed "
+                          "(mesh objects only; default: the file's, else 0)")
     _add_robot_flags(sol, in_solve=True)
     sol.set_defaults(func=_solve)
-    rob = sub.add_parser("robot", help="map a saved result onto a robot arm (IK, torques, collisions)")
+    rob = sub.add_parser("robot", help="map a saved result onto a robot arm (IK, torques, collisions)",
+                         parents=[common])
     rob.add_argument("result", type=Path, help="result file (.npz or .json, or their common stem)")
     rob.add_argument("--task", required=True, help="the result's task file or built-in name")
     _add_robot_flags(rob, in_solve=False)
@@ -286,7 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     rob.add_argument("--out", type=Path, default=None,
                      help="arm plan path stem (default: RESULT_arm next to the result)")
     rob.set_defaults(func=_robot)
-    show = sub.add_parser("show", help="summarise a saved result")
+    show = sub.add_parser("show", help="summarise a saved result", parents=[common])
     show.add_argument("result", type=Path, help="result file (.npz or .json, or their common stem)")
     show.add_argument("--html", type=Path, default=None,
                       help="write the meshcat animation as one self-contained offline HTML file")
@@ -301,7 +355,8 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--table", action="store_true", help="print the per-step table with --html/--plots")
     show.set_defaults(func=_show)
     sub.add_parser("bench", help="reproduce the paper's Table I / II (stocs-pin bench --help)", add_help=False)
-    geo = sub.add_parser("geometry", help="load a mesh, sample its surface, print mass properties")
+    geo = sub.add_parser("geometry", help="load a mesh, sample its surface, print mass properties",
+                         parents=[common])
     geo.add_argument("mesh", type=Path, help="OBJ/STL/OFF/DAE file")
     geo.add_argument("--scale", type=float, default=1.0, help="uniform scale (default 1)")
     geo.add_argument("--resolution", type=float, default=0.005, help="point spacing in m (default 0.005)")
@@ -313,12 +368,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv and argv[0] == "bench":
-        # The paper benchmark has its own options (see `stocs-pin bench --help`).
+    leading = 0  # global -q / -v flags before the subcommand
+    while leading < len(argv) and argv[leading] in ("-q", "--quiet", "--verbose") or (
+            leading < len(argv) and argv[leading].startswith("-v") and set(argv[leading][1:]) == {"v"}):
+        leading += 1
+    if leading < len(argv) and argv[leading] == "bench":
+        # The paper benchmark has its own options (see `stocs-pin bench --help`), -q / -v too.
         from .bench import bench_main
 
-        return bench_main(argv[1:])
+        return bench_main(argv[leading + 1:] + argv[:leading])
     args = build_parser().parse_args(argv)
+    args.verbose += args.verbose_after
+    args.quiet = args.quiet or args.quiet_after
     level = logging.ERROR if args.quiet else (logging.INFO if args.verbose else logging.WARNING)
     logging.basicConfig(level=level, format="%(message)s")
     try:

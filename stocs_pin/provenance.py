@@ -106,6 +106,8 @@ class Provenance:
         package_version: ``stocs_pin.__version__``.
         git_commit: :func:`git_commit` of the package's work tree, or None.
         created: UTC time of the solve's end, ISO 8601.
+        task_seed: the seed the task's cloud was sampled with (:attr:`Task.seed`), so that
+            the task can be rebuilt (``stocs-pin solve --seed``); None when unknown.
     """
 
     task_name: str
@@ -115,6 +117,7 @@ class Provenance:
     package_version: str
     git_commit: str | None
     created: str
+    task_seed: int | None = None
 
     @classmethod
     def of(cls, task, options) -> Provenance:
@@ -125,6 +128,7 @@ class Provenance:
             task_source=str(task.source) if task.source is not None else None,
             options=options_as_dict(options), package_version=__version__, git_commit=git_commit(),
             created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            task_seed=getattr(task, "seed", None),
         )
 
     def as_dict(self) -> dict:
@@ -135,7 +139,8 @@ class Provenance:
         names = [f.name for f in dataclasses.fields(cls)]
         if not isinstance(data, dict):
             raise ValueError(f"{where}: key 'provenance' must be a table, got {type(data).__name__}")
-        missing = [n for n in names if n not in data]
+        optional = {f.name for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
+        missing = [n for n in names if n not in data and n not in optional]
         if missing:
             raise ValueError(f"{where}: key 'provenance' lacks {', '.join(missing)}")
-        return cls(**{n: data[n] for n in names})
+        return cls(**{n: data[n] for n in names if n in data})

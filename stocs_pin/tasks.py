@@ -219,6 +219,8 @@ class Task:
             ``kind`` is the default, the solve chooses the oracle).
         environment_parts: the parts whose union is ``problem.environment``, in file order.
         arm: the ``[arm]`` table, or None.
+        seed: the seed the cloud was sampled with (None: a point-cloud object, or a task
+            built in memory).
     """
 
     name: str
@@ -230,6 +232,7 @@ class Task:
     oracle: OracleOptions = field(default_factory=OracleOptions)
     environment_parts: tuple[EnvironmentPart, ...] = ()
     arm: TaskArm | None = None
+    seed: int | None = None
 
     @property
     def n_points(self) -> int:
@@ -478,8 +481,9 @@ def _scale(reader: _Reader) -> float | np.ndarray:
     return float(s[0]) if np.all(s == s[0]) else s
 
 
-def _read_object(reader: _Reader, base: Path):
-    """(RigidObject, points (n, 3), mesh or None)."""
+def _read_object(reader: _Reader, base: Path, seed_override: int | None = None):
+    """(RigidObject, points (n, 3), mesh or None, sampling seed or None); ``seed_override``
+    replaces the file's ``seed``."""
     has_mesh, has_points = reader.has("mesh"), reader.has("points")
     if has_mesh == has_points:
         reader.fail(f"{reader.where} needs exactly one of mesh = '...' or points = '...'")
@@ -503,7 +507,7 @@ def _read_object(reader: _Reader, base: Path):
         sampling = reader.string("sampling", "area")
         if sampling not in ("area", "blue_noise"):
             reader.key_error("sampling", f"must be 'area' or 'blue_noise', got {sampling!r}")
-        seed = reader.integer("seed", 0, minimum=0)
+        seed = reader.integer("seed", 0, minimum=0) if seed_override is None else seed_override
         try:
             mesh = load_mesh(path, scale=scale)
         except MeshError as exc:
@@ -523,6 +527,10 @@ def _read_object(reader: _Reader, base: Path):
         for key in ("resolution", "sampling", "seed"):
             if reader.has(key):
                 reader.key_error(key, "applies only to a mesh object (points are used as given)")
+        if seed_override is not None:
+            reader.fail(f"{reader.where} is a point cloud: a sampling seed applies only to a mesh "
+                        f"object (points are used as given)")
+        seed = None
         path = reader.path("points", base)
         try:
             points = load_point_cloud(path)
@@ -536,7 +544,7 @@ def _read_object(reader: _Reader, base: Path):
     body = RigidObject(mass=mass, com=np.array(com), inertia=np.array(inertia), size=size)
     points = np.ascontiguousarray(points, dtype=np.float64)
     points.setflags(write=False)
-    return body, points, mesh
+    return body, points, mesh, seed
 
 
 def _read_environment(label: str, value, base: Path, cache_dir) -> tuple[EnvironmentPart, ...]:
@@ -757,13 +765,16 @@ def _check_pose(label, name, placement, bounds, environment, points, tolerance):
 
 
 # =========================================================================== loading
-def load_task(path: str | os.PathLike, *, cache_dir: str | os.PathLike | None = None) -> Task:
+def load_task(path: str | os.PathLike, *, cache_dir: str | os.PathLike | None = None,
+              seed: int | None = None) -> Task:
     """Load and validate a task file (TOML; schema in the module docstring).
 
     Parameters:
         path: the task file. Paths inside it are relative to its folder.
         cache_dir: disk cache for baked mesh environments (default: GridSDF's default,
             ``$STOCS_PIN_CACHE`` or ``~/.cache/stocs_pin``).
+        seed: point-cloud sampling seed (int >= 0) replacing the file's ``[object] seed``
+            (mesh objects only); None keeps the file's.
 
     Raises:
         TaskError: the file is missing or not TOML, or any key or value is invalid; the
@@ -817,7 +828,10 @@ def load_task(path: str | os.PathLike, *, cache_dir: str | os.PathLike | None = 
     arm = _read_arm(section("arm", _ARM_KEYS)) if "arm" in data else None
     if arm is not None and robot is None:
         top.fail("[arm] needs a [robot] contact patch to map")
-    body, points, mesh = _read_object(section("object", _OBJECT_KEYS), base)
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+        raise TaskError(f"{label}: the sampling seed must be an integer >= 0, got {seed!r}")
+    body, points, mesh, sample_seed = _read_object(section("object", _OBJECT_KEYS), base,
+                                                   None if seed is None else int(seed))
     if robot is not None:
         _check_robot_contacts(label, robot, mesh, points)
     parts = _read_environment(label, data["environment"], base, cache_dir)
@@ -857,6 +871,7 @@ def load_task(path: str | os.PathLike, *, cache_dir: str | os.PathLike | None = 
         oracle=oracle,
         environment_parts=parts,
         arm=arm,
+        seed=sample_seed,
     )
 
 
