@@ -347,27 +347,36 @@ def test_quick_bench_end_to_end(tmp_path):
 
 
 def test_table1_outputs_on_tiny_task(tiny_dir, tmp_path):
-    """Table I with two oracles on the tiny task: CSV with true/false, Markdown, two PNGs."""
+    """Table I with two oracles on the tiny task, each with the paper's Alg. 1 and our loop:
+    CSV with true/false, Markdown with both columns per oracle, the PNGs per loop."""
     out = tmp_path / "out1"
     code = bench_main(["--models", str(tiny_dir), "--out", str(out), "--table", "both",
                        "--oracles", "MVO,TAMVO+SD+TS", "-q"])  # fmt: skip
     rows = list(csv.DictReader((out / "table1.csv").open()))
-    assert [(r["task"], r["oracle"]) for r in rows] == [("tiny_push", "MVO"),
-                                                        ("tiny_push", "TAMVO+SD+TS")]
+    assert [(r["task"], r["oracle"], r["loop"]) for r in rows] == [
+        ("tiny_push", "MVO", "paper"), ("tiny_push", "MVO", "stocs_pin"),
+        ("tiny_push", "TAMVO+SD+TS", "paper"), ("tiny_push", "TAMVO+SD+TS", "stocs_pin")]
     assert all(r["success"] in ("true", "false") for r in rows)
-    for name in ("fig4_index_points.png", "fig4_time.png", "tables.md", "table2.csv"):
+    for name in ("fig4_index_points.png", "fig4_time.png", "fig4_index_points_paper-loop.png",
+                 "fig4_time_paper-loop.png", "tables.md", "table2.csv"):
         assert (out / name).stat().st_size > 0
-    assert code == (0 if rows[1]["success"] == "true" else 1)
+    assert code == (0 if rows[3]["success"] == "true" else 1)  # Table II: our loop
     t1 = (out / "tables.md").read_text()
-    assert "Success rate (paper)" in t1 and "0.75" in t1
+    assert "| Oracle | Paper | Alg. 1 as published (`--paper-loop`) | stocs_pin loop |" in t1
+    for r in rows:  # each run's rate in its own column: 1/1 or 0/1
+        assert (out / "results" / f"tiny_push_{r['oracle']}{'_paper-loop' if r['loop'] == 'paper' else ''}.json").is_file()
+    mvo = next(line for line in t1.splitlines() if line.startswith("| MVO |"))
+    assert mvo.split("|")[2].strip() == "0.75"
+    assert [c.strip()[:4] for c in mvo.split("|")[3:5]] == [
+        "1.00" if r["success"] == "true" else "0.00" for r in rows[:2]]
     # --resume reuses the recorded runs (no solve) and reproduces the same rows.
     journal = (out / "runs.jsonl").read_text().splitlines()
-    assert len(journal) == 2
+    assert len(journal) == 4
     assert bench_main(["--models", str(tiny_dir), "--out", str(out), "--table", "both",
                        "--oracles", "MVO,TAMVO+SD+TS", "--resume", "-q"]) == code  # fmt: skip
     again = list(csv.DictReader((out / "table1.csv").open()))
     assert again == rows
-    assert "2 more reused with --resume" in (out / "tables.md").read_text()
+    assert "4 more reused with --resume" in (out / "tables.md").read_text()
 
 
 def test_paper_loop_is_recorded_and_not_mixed_on_resume(tiny_dir, tmp_path):

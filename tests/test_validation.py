@@ -11,7 +11,9 @@ import pytest
 from test_paper import tiny_dir, tiny_task  # noqa: F401 - the fixture and its table
 from test_tasks import base_task, write
 
-from stocs_pin import paper, tasks, validation
+from stocs_pin import tasks, validation
+from stocs_pin.paper import schema
+from stocs_pin.paper.stand_ins import _rest_shift
 from stocs_pin.geometry.sdf import HalfSpace, Sphere
 from stocs_pin.oracle import OracleKind, OracleOptions
 from stocs_pin.paper import PaperTaskError, load_paper_tasks
@@ -47,7 +49,7 @@ def test_unit_quaternion_normalises_within_the_one_tolerance():
 
 
 def test_both_readers_share_the_helpers_and_the_tolerance():
-    for module in (tasks, paper):
+    for module in (tasks, schema):
         assert module.QUATERNION_TOLERANCE is validation.QUATERNION_TOLERANCE
         assert module.is_number is validation.is_number
         assert module.array_shape is validation.array_shape
@@ -99,7 +101,7 @@ def test_rest_helper_on_a_tilted_pose_and_a_curved_surface():
     points = rng.normal(size=(200, 3)) * 0.03
     pose = pin.SE3(pin.exp3(np.array([0.3, -0.2, 0.5])), np.array([0.1, 0.0, 0.4]))
     for environment in (HalfSpace(), Sphere((0.1, 0.0, -1.0), 1.0)):
-        shift = paper._rest_shift(environment, points, pose)
+        shift = _rest_shift(environment, points, pose)
         assert abs(clearance(environment, points + shift, pose)) <= 1e-9
         rest = rest_placement(environment, points, pose)
         assert np.allclose(pose.rotation @ shift, rest.translation - pose.translation, atol=1e-15)
