@@ -2,7 +2,9 @@
 """Reproduce the paper's Table I and Table II (also ``stocs-pin bench``).
 
     python tools/bench_paper.py [--models DIR] [--out DIR] [--tasks a,b] [--oracles LIST|all]
-                                [--table I|II|both] [--jobs N] [--quick] [-q | -v]
+                                [--table I|II|both] [--loops stocs_pin,paper | --paper-loop]
+                                [--points paper|resolution] [--jobs N] [--time-limit S]
+                                [--resume] [--quick] [-q | -v]
 
 See :mod:`stocs_pin.bench` for the columns, the output files and the exit codes.
 """

@@ -70,9 +70,12 @@ class StandInFit:
         if self.levelled_tilt_deg is not None:
             parts.append(f"levelled at the start (undoing a {self.levelled_tilt_deg:.2f} deg tilt)")
         parts.append(f"object frame shifted {np.linalg.norm(self.shift) * 1e3:.2f} mm to rest at the start")
-        if self.flattened_vertices:
+        if self.flattened_vertices and self.flattened_depth >= 1e-6:
             parts.append(f"{self.flattened_vertices} vertices projected onto the surface where it "
-                         f"sank {self.flattened_depth * 1e3:.3g} mm at the goal")
+                         f"sank {self.flattened_depth * 1e3:.2f} mm at the goal")
+        elif self.flattened_vertices:
+            parts.append(f"{self.flattened_vertices} vertices on the surface at the goal (inside by "
+                         f"round-off, < 1 um) projected onto it")
         else:
             parts.append("no vertex projected at the goal")
         parts.append(f"robot contacts moved {np.max(self.robot_moves) * 1e3:.1f} mm at most onto "
