@@ -121,3 +121,23 @@ def test_seed_of_a_point_cloud_task_is_an_error(tmp_path, capsys):
         load_task(tmp_path / "ball.toml", seed=1)
     assert main(["solve", str(tmp_path / "ball.toml"), "--seed", "1"]) == 2
     assert "a sampling seed applies only to a mesh object" in capsys.readouterr().err
+
+
+def test_global_flags_before_bench_reach_it(capsys):
+    assert main(["-q", "bench", "--help"]) == 0
+    assert "--points {paper,resolution}" in capsys.readouterr().out
+    assert main(["-q", "bench", "--loops", "nope"]) == 2
+    assert "--loops: unknown loop 'nope'" in capsys.readouterr().err
+
+
+def test_results_without_a_recorded_seed_still_load():
+    from stocs_pin.provenance import Provenance
+
+    prov = Provenance.of(load_builtin("box_push", seed=4), StocsOptions())
+    data = prov.as_dict()
+    assert data["task_seed"] == 4
+    del data["task_seed"]  # a result written before the seed was recorded
+    assert Provenance.from_dict(data, "old.json").task_seed is None
+    del data["task_digest"]
+    with pytest.raises(ValueError, match="old.json: key 'provenance' lacks task_digest"):
+        Provenance.from_dict(data, "old.json")

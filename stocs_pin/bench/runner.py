@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import multiprocessing
 import os
 import time
@@ -381,6 +380,6 @@ def reusable_rows(journal: Path, time_limit: float | None) -> dict:
             ok = limit == time_limit
         else:
             ok = time_limit is None or float(row.get("time_s") or 0.0) <= time_limit
-        if ok and not (isinstance(row.get("time_s"), float) and math.isnan(row["time_s"])):
+        if ok:
             out[(row["task"], row["oracle"], row["loop"])] = row
     return out
