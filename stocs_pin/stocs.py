@@ -33,7 +33,7 @@ import os
 import time
 import zipfile
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +48,8 @@ from .sqp import IterationLog, SQPOptions, SQPSolver, Status, residuals
 
 log = logging.getLogger(__name__)
 
+#: ``StocsResult.status`` of a solve stopped by ``StocsOptions.time_limit``.
+TIME_LIMIT = "time_limit"
 RESULT_FORMAT = "stocs_pin.result/2"
 #: Formats :meth:`StocsResult.load` reads. /1 lacks the per-QP logs and the provenance
 #: (they load empty / None).
@@ -93,6 +95,10 @@ class StocsOptions:
             whose deepest sample penetrates deeper than ``penetration_tolerance`` (exact
             distance) gets that sample as a new index point, appended to the cloud
             (``StocsResult.refined_points``), and the loop goes on. 0 disables. Default 1e-3.
+        time_limit: wall-clock budget of the loop, s, or None (no limit, the default). It
+            is checked after every accepted SQP step (through the SQP ``interrupt`` hook)
+            and after every outer iteration; a solve that reaches it stops with status
+            ``"time_limit"`` (never a success) and the plan of its last iterate, checked.
         verbose: log one line per outer iteration at INFO level.
     """
 
@@ -106,6 +112,7 @@ class StocsOptions:
     exchange_penetration: float = 1e-2
     second_contact_reach: float = 2e-3
     mesh_refinement: float = 1e-3
+    time_limit: float | None = None
     verbose: bool = False
 
     def __post_init__(self):
@@ -124,6 +131,8 @@ class StocsOptions:
             raise ValueError(f"second_contact_reach must be a distance >= 0 m, got {self.second_contact_reach}")
         if not (np.isfinite(self.mesh_refinement) and self.mesh_refinement >= 0):
             raise ValueError(f"mesh_refinement must be a spacing >= 0 m (0: off), got {self.mesh_refinement}")
+        if self.time_limit is not None and not self.time_limit > 0:
+            raise ValueError(f"time_limit must be > 0 s or None, got {self.time_limit}")
 
 
 @dataclass
@@ -351,11 +360,7 @@ def stocs_options_for(task, kind=None, **overrides) -> StocsOptions:
     """Options for a loaded :class:`~stocs_pin.tasks.Task`, with its oracle parameters."""
     from .oracle import OracleKind
 
-    o = task.oracle
-    oracle = OracleOptions(
-        kind=kind or OracleKind.TAMVO_SD_TS, d_max=o.d_max, uniqueness=o.uniqueness,
-        time_smoothing=o.time_smoothing, spatial_disturbances=o.spatial_disturbances,
-    )
+    oracle = replace(task.oracle, kind=kind or OracleKind.TAMVO_SD_TS)
     return StocsOptions(oracle=oracle, **overrides)
 
 
@@ -409,7 +414,7 @@ def solve(
     history: list[list[np.ndarray]] = []
     logs: list[OuterIterationLog] = []
     status, message, success = Status.ITERATION_LIMIT, "outer iteration limit reached", False
-    sqp_res = None
+    sqp_res, timed_out = None, None
     # Where the environment's gradient is reliable at any depth (the half-space), a sinking
     # step itself is handed back: its deepest points are the most telling. Elsewhere it is
     # shortened to stay within the limit, so that no cloud point is carried past a medial
@@ -443,6 +448,7 @@ def solve(
         # stay closed (the linearised complementarity pins them): that first plain QP
         # is infeasible, and proving it costs proxsuite its iteration cap.
         start_elastic = bool(grew and k > 1 and mpcc.index_penetration(it) > 0.0)
+        interrupt = _with_deadline(interrupt, t_start, opts.time_limit)
         sqp_res = solver.solve(mpcc, it, workspace=ws, max_iterations=budget, interrupt=interrupt,
                                shorten_interrupted=shorten_sinking, start_elastic=start_elastic)
         if sqp_res.status is Status.NUMERICAL_FAILURE:
@@ -486,6 +492,9 @@ def solve(
                 log.info("      mesh refinement: %d sample(s) deeper than %.1e m added (steps %s)",
                          len(added), opts.penetration_tolerance, sorted(added))
             continue
+        if opts.time_limit is not None and time.perf_counter() - t_start > opts.time_limit:
+            timed_out = f"time limit of {opts.time_limit:g} s reached after {k} outer iterations"
+            break
         if not grew and k > 1:
             if sqp_res.converged:
                 status, message = Status.INFEASIBLE, (
@@ -499,6 +508,8 @@ def solve(
     if n_parts > 1:
         result.contact_parts = [c % n_parts for c in contact_sets]
     result.refined_points = cloud[n_given:].copy()
+    if timed_out:
+        result.status, result.message = TIME_LIMIT, timed_out
     return _verified(problem, result, cloud[:n_given], opts, object_mesh, environment_parts)
 
 
@@ -580,6 +591,19 @@ def solve_task(task, options: StocsOptions | None = None,
                    environment_parts=task.environment_parts, progress=progress)
     result.provenance = Provenance.of(task, opts)
     return result
+
+
+def _with_deadline(interrupt, t_start: float, time_limit: float | None):
+    """``interrupt`` that also stops the inner solve once ``time_limit`` s have passed."""
+    if time_limit is None:
+        return interrupt
+
+    def timed(x: Iterate) -> str | None:
+        if time.perf_counter() - t_start > time_limit:
+            return f"time limit of {time_limit:g} s reached"
+        return interrupt(x) if interrupt is not None else None
+
+    return timed
 
 
 def sinking_test(closest: ClosestPoints, mpcc: InnerMPCC, limit: float, start_depth: float,
