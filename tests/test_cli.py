@@ -64,3 +64,17 @@ def test_bad_task_and_bad_oracle_are_exit_code_2(capsys, tmp_path):
     assert "bad.toml" in capsys.readouterr().err
     assert main(["solve", "box_push", "--oracle", "best"]) == 2
     assert "unknown oracle" in capsys.readouterr().err
+
+
+def test_written_files_have_ordinary_permissions(tmp_path):
+    """Atomic writes must not leave results readable by their owner only (mkstemp's 0600)."""
+    import os
+
+    from stocs_pin.fileio import atomic_write
+
+    umask = os.umask(0o022)
+    try:
+        atomic_write(tmp_path / "r.json", lambda f: f.write(b"{}"))
+    finally:
+        os.umask(umask)
+    assert (tmp_path / "r.json").stat().st_mode & 0o777 == 0o644
