@@ -111,10 +111,13 @@ def _map_and_report(args, result, task, out) -> int:
         print(f"base search {stats['mapped']} placements mapped ({stats['reachable']} of "
               f"{stats['candidates']} candidates within reach), {stats['feasible']} feasible, "
               f"{stats['time']:.2f} s")
+    replanned = None
     if getattr(args, "replan", False):
         outcome = replan_for_robot(result, task, arm, base if base is not None else task_base, options)
         plan = outcome.plan
         print(f"re-plan     {outcome.rounds} STOCS re-solve(s): {outcome.message}")
+        if outcome.rounds:
+            replanned = outcome.result
     elif plan is None:
         plan = map_to_robot(result, task, arm, base if base is not None else task_base, options)
     xyzq = plan.base_array
@@ -124,6 +127,16 @@ def _map_and_report(args, result, task, out) -> int:
         print(line)
     print(plan.message)
     if out is not None:
+        out = Path(out)
+        if replanned is not None:
+            # The arm plan maps the re-planned result: save that result too, beside the
+            # original (never over it), and the arm plan under its name, so that `show`
+            # draws the two together.
+            base_name = out.name[: -len("_arm")] if out.name.endswith("_arm") else out.name
+            stem = out.with_name(base_name + "_replanned")
+            r_npz, r_js = replanned.save(stem)
+            print(f"saved       {r_npz} and {r_js} (the re-planned result)")
+            out = stem.with_name(stem.name + "_arm")
         npz, js = plan.save(out)
         print(f"saved       {npz} and {js}")
     return 0 if plan.ok else 3

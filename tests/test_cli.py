@@ -78,3 +78,25 @@ def test_written_files_have_ordinary_permissions(tmp_path):
     finally:
         os.umask(umask)
     assert (tmp_path / "r.json").stat().st_mode & 0o777 == 0o644
+
+
+def test_robot_replan_saves_the_replanned_result_beside_the_original(capsys, tmp_path, monkeypatch):
+    """`stocs-pin robot RESULT --replan`: when STOCS was solved again, the re-planned result
+    is saved (RESULT_replanned) with its arm plan; the original result is left alone."""
+    import stocs_pin.robot as robot
+    from stocs_pin.stocs import StocsResult
+
+    assert main(["solve", "box_push", "--out", str(tmp_path), "-q"]) == 0
+    original = (tmp_path / "box_push.npz").read_bytes()
+    real = robot.replan_for_robot
+
+    def replanned_once(result, task, arm, base, options):
+        out = real(result, task, arm, base, options)
+        return robot.ReplanResult(out.plan, result, out.success, 1, out.limits, "re-planned (test)")
+
+    monkeypatch.setattr(robot, "replan_for_robot", replanned_once)
+    code = main(["robot", str(tmp_path / "box_push.json"), "--task", "box_push", "--replan"])
+    assert code == 0, capsys.readouterr().out
+    assert (tmp_path / "box_push.npz").read_bytes() == original
+    StocsResult.load(tmp_path / "box_push_replanned.json")
+    assert (tmp_path / "box_push_replanned_arm.json").is_file()
