@@ -117,7 +117,9 @@ ELASTIC_RETRY_RATIO = 0.5
 #: During an elastic run, the plain QP is retried only when no index point is deeper
 #: inside the environment than this fraction of the object's size (its length scale).
 #: On plane_koala, retries with index points 1-5 mm deep all failed and those at most
-#: 0.1 mm deep solved (the object is 0.25 m across).
+#: 0.1 mm deep solved (the object is 0.25 m across). Held out (``tools/check_constants.py``:
+#: the six mesh-environment tasks and box_step, made after it was tuned): with the gate
+#: 49 QPs / 15.6 s, without it 53 / 18.1 s, all solved.
 PLAIN_RETRY_DEPTH = 1e-3
 
 #: Halvings of a step flagged by the caller's ``interrupt`` test before giving up on it.
@@ -142,11 +144,14 @@ class QPOptions:
             1e-6 detects truly infeasible ones only at the iteration cap. On dumped sofa and
             plate QPs, 1e-4 detected every infeasible one within 11-18 proxsuite outer
             iterations, but it raised a false alarm on the box tests at eps = 1e-6; 1e-5
-            detects some early and raised none. Default 1e-5.
+            detects some early and raised none. Held out (``tools/check_constants.py``):
+            1e-4, 1e-5 and 1e-6 give the same 49 QPs on the mesh tasks and box_step (none
+            of their QPs is infeasible enough to tell). Default 1e-5.
         iterative_refinement: proxsuite's ``nb_iterative_refinement`` (its default is
             10). One step reaches the same tolerance with the same iterations on our QPs
             and saves 12-20% of the solve time (sofa_pillow 9.3-10.2 s -> 8.0-8.3 s).
-            Default 1.
+            Held out (``tools/check_constants.py``): the same 49 QPs in 15.6 s instead of
+            18.4 s on the mesh tasks and box_step. Default 1.
     """
 
     eps_abs: float = 1e-9
@@ -189,7 +194,9 @@ class SQPOptions:
             the fraction ``stall_decrease`` over the last ``stall_window`` QPs: the index
             set cannot be made feasible here, and the QPs are better spent after the
             oracle has grown it. 2% let plane_shoe creep at ~0.7% per QP for 50-QP stages
-            (47 s); 10% hands such stages to the outer loop (11 s). Defaults 4 and 0.1.
+            (47 s); 10% hands such stages to the outer loop (11 s). Held out
+            (``tools/check_constants.py``): 5%, 10% and 20% give the same 49 QPs on the
+            mesh tasks and box_step, whose stages do not stall. Defaults 4 and 0.1.
         verbose: log one table row per iteration at INFO level.
         scholtes: the relaxation schedule.
         qp: proxsuite settings.

@@ -78,7 +78,11 @@ class StocsOptions:
             cannot hold the object there; ``inf`` disables, as in the paper, where each
             inner solve runs its budget); from a start deeper than this, once the index
             points are within ``penetration_tolerance`` (:func:`sinking_test`). Not
-            applied when the oracle added nothing.
+            applied when the oracle added nothing. Tuned on plane_koala (176 s -> 41 s; without
+            it the koala sank 11 cm); held out (``tools/check_constants.py``: the mesh tasks
+            and box_step) it does not help: all solve either way, 49 QPs / 15.6 s with it,
+            44 / 13.9 s without (book_wall_pivot 4 outer iterations instead of 2). Kept for
+            the deep sinking it prevents; the mesh tasks never sink that deep.
             Default 1e-2.
         second_contact_reach: an index point is in contact with its nearest environment
             part and, when the environment has several (``contact_parts``: a union's
