@@ -33,7 +33,7 @@ import os
 import time
 import zipfile
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +49,8 @@ from .verify import LOADED_GAP_TOLERANCE
 
 log = logging.getLogger(__name__)
 
+#: ``StocsResult.status`` of a solve stopped by ``StocsOptions.time_limit``.
+TIME_LIMIT = "time_limit"
 RESULT_FORMAT = "stocs_pin.result/2"
 #: Formats :meth:`StocsResult.load` reads. /1 lacks the per-QP logs and the provenance
 #: (they load empty / None).
@@ -77,13 +79,36 @@ class StocsOptions:
             cannot hold the object there; ``inf`` disables, as in the paper, where each
             inner solve runs its budget); from a start deeper than this, once the index
             points are within ``penetration_tolerance`` (:func:`sinking_test`). Not
-            applied when the oracle added nothing.
+            applied when the oracle added nothing. Tuned on plane_koala (176 s -> 41 s; without
+            it the koala sank 11 cm); held out (``tools/check_constants.py``: the mesh tasks
+            and box_step) it does not help: all solve either way, 49 QPs / 15.6 s with it,
+            44 / 13.9 s without (book_wall_pivot 4 outer iterations instead of 2). Kept for
+            the deep sinking it prevents; the mesh tasks never sink that deep.
             Default 1e-2.
         loaded_gap_tolerance: widest gap, m, that a contact force above 1 % of the weight
             may act across in a successful plan (:mod:`stocs_pin.verify`). Default
             ``LOADED_GAP_TOLERANCE`` = 5e-5 (0.05 mm: forces only where the object touches);
             ``inf`` only reports it, for solves with a looser relaxation than the default
             (e.g. :data:`~stocs_pin.sqp.PAPER_SCHOLTES`), which must say so.
+        second_contact_reach: an index point is in contact with its nearest environment
+            part and, when the environment has several (``contact_parts``: a union's
+            parts), with each other part it is within this distance of, m; each contact has
+            its own non-penetration constraint, force, pyramid and complementarity, so a box
+            edge in a corner can push on the floor and the wall at once. Contacts are
+            re-expanded at every outer iteration. Default 2e-3 (chosen on box_step;
+            checked on the corner of three primitives in ``tests/test_parts.py``: with the
+            oracle's 1 cm, box_step carried 27 contacts per step and took 1.8x longer).
+        mesh_refinement: spacing (m) of the object-surface samples (plus the mesh's
+            vertices) checked when the loop converges, if :func:`solve` is given the
+            object mesh. An environment edge can poke between cloud points (sofa_pillow:
+            2.3 mm into the pillow at a 5 mm cloud spacing, 0.06 mm on the cloud): each step
+            whose deepest sample penetrates deeper than ``penetration_tolerance`` (exact
+            distance) gets that sample as a new index point, appended to the cloud
+            (``StocsResult.refined_points``), and the loop goes on. 0 disables. Default 1e-3.
+        time_limit: wall-clock budget of the loop, s, or None (no limit, the default). It
+            is checked after every accepted SQP step (through the SQP ``interrupt`` hook)
+            and after every outer iteration; a solve that reaches it stops with status
+            ``"time_limit"`` (never a success) and the plan of its last iterate, checked.
         verbose: log one line per outer iteration at INFO level.
     """
 
@@ -96,6 +121,9 @@ class StocsOptions:
     support_points: int = 1
     exchange_penetration: float = 1e-2
     loaded_gap_tolerance: float = LOADED_GAP_TOLERANCE
+    second_contact_reach: float = 2e-3
+    mesh_refinement: float = 1e-3
+    time_limit: float | None = None
     verbose: bool = False
 
     def __post_init__(self):
@@ -112,6 +140,12 @@ class StocsOptions:
             raise ValueError(f"penetration_tolerance must be > 0, got {self.penetration_tolerance}")
         if not self.loaded_gap_tolerance > 0:  # NaN fails too
             raise ValueError(f"loaded_gap_tolerance must be > 0, got {self.loaded_gap_tolerance}")
+        if not (np.isfinite(self.second_contact_reach) and self.second_contact_reach >= 0):
+            raise ValueError(f"second_contact_reach must be a distance >= 0 m, got {self.second_contact_reach}")
+        if not (np.isfinite(self.mesh_refinement) and self.mesh_refinement >= 0):
+            raise ValueError(f"mesh_refinement must be a spacing >= 0 m (0: off), got {self.mesh_refinement}")
+        if self.time_limit is not None and not self.time_limit > 0:
+            raise ValueError(f"time_limit must be > 0 s or None, got {self.time_limit}")
 
 
 @dataclass
@@ -164,6 +198,14 @@ class StocsResult:
     tolerances, failures), or None for a result that was not checked."""
     provenance: Provenance | None = None
     """Task, options, version and commit of the solve (:func:`solve_task` sets it)."""
+    contact_parts: list[np.ndarray] | None = None
+    """Per step, the environment part (index into ``environment.contact_parts``) of each
+    contact, aligned with ``contact_indices`` (a point may appear once per part); None
+    when every contact is with the whole environment (a single part)."""
+    refined_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """Object-frame points the mesh refinement appended to the given cloud
+    (:attr:`StocsOptions.mesh_refinement`); contact indices ``>= len(cloud)`` refer to
+    them: the solver's cloud is ``vstack([cloud, refined_points])``."""
 
     @property
     def poses(self) -> list[pin.SE3]:
@@ -215,8 +257,11 @@ class StocsResult:
             "twists": self.twists,
             "robot_points": self.robot_points,
             "robot_forces": self.robot_forces,
+            "refined_points": np.asarray(self.refined_points, dtype=np.float64).reshape(-1, 3),
         }
         arrays.update(_pack("contact_indices", self.contact_indices))
+        if self.contact_parts is not None:
+            arrays.update(_pack("contact_parts", self.contact_parts))
         arrays.update(_pack("contact_points", self.contact_points, width=3))
         arrays.update(_pack("contact_forces", self.contact_forces, width=3))
         flat_hist = [idx for outer in self.index_history for idx in outer]
@@ -296,6 +341,8 @@ class StocsResult:
             time=summary["time"],
             verification=summary.get("verification"),
             provenance=Provenance.from_dict(prov, str(json_path)) if prov is not None else None,
+            refined_points=d["refined_points"] if "refined_points" in d else np.zeros((0, 3)),
+            contact_parts=_unpack("contact_parts", d) if "contact_parts_flat" in d else None,
         )
         n = len(result.pose_array)
         if result.pose_array.ndim != 2 or result.pose_array.shape[1] != 7 or n != summary["n_steps"]:
@@ -326,11 +373,7 @@ def stocs_options_for(task, kind=None, **overrides) -> StocsOptions:
     """Options for a loaded :class:`~stocs_pin.tasks.Task`, with its oracle parameters."""
     from .oracle import OracleKind
 
-    o = task.oracle
-    oracle = OracleOptions(
-        kind=kind or OracleKind.TAMVO_SD_TS, d_max=o.d_max, uniqueness=o.uniqueness,
-        time_smoothing=o.time_smoothing, spatial_disturbances=o.spatial_disturbances,
-    )
+    oracle = replace(task.oracle, kind=kind or OracleKind.TAMVO_SD_TS)
     return StocsOptions(oracle=oracle, **overrides)
 
 
@@ -366,17 +409,25 @@ def solve(
     if not np.all(np.isfinite(cloud)):
         raise ValueError("cloud must be finite")
     t_start = time.perf_counter()
+    n_given = len(cloud)
     closest = ClosestPoints(cloud, problem.environment)
+    refine = _MeshRefinement(object_mesh, problem.environment, opts) \
+        if object_mesh is not None and opts.mesh_refinement > 0 else None
+    refined = False
     T = problem.n_steps
     index_sets = [np.zeros(0, dtype=np.int64) for _ in range(T)]
-    mpcc = InnerMPCC(problem, [cloud[i] for i in index_sets])
+    # Contacts per step, coded ``cloud index * n_parts + part``: with several environment
+    # parts, an index point within reach of two (a floor and a wall) is in contact with both.
+    n_parts = len(problem.environment.contact_parts)
+    contact_sets = [np.zeros(0, dtype=np.int64) for _ in range(T)]
+    mpcc = _inner_problem(problem, cloud, contact_sets, n_parts)
     ws = mpcc.new_workspace()
     it = mpcc.initial_iterate(ws)
     solver = SQPSolver(opts.sqp)
     history: list[list[np.ndarray]] = []
     logs: list[OuterIterationLog] = []
     status, message, success = Status.ITERATION_LIMIT, "outer iteration limit reached", False
-    sqp_res = None
+    sqp_res, timed_out = None, None
     # Where the environment's gradient is reliable at any depth (the half-space), a sinking
     # step itself is handed back: its deepest points are the most telling. Elsewhere it is
     # shortened to stay within the limit, so that no cloud point is carried past a medial
@@ -391,11 +442,13 @@ def solve(
         new_sets = select(opts.oracle, closest, it.rotations, it.positions, index_sets)
         if opts.support_points and sqp_res is not None and _ended_infeasible(sqp_res):
             new_sets = _add_support_points(opts, problem, mpcc, ws, it, closest, new_sets)
-        grew = any(len(n) > len(o) for n, o in zip(new_sets, index_sets))
+        new_contacts = _contacts(problem, cloud, new_sets, contact_sets, it, opts.second_contact_reach)
+        grew = refined or any(len(n) > len(o) for n, o in zip(new_contacts, contact_sets))
+        refined = False
         if grew or k == 1:
-            new_mpcc = InnerMPCC(problem, [cloud[i] for i in new_sets])
+            new_mpcc = _inner_problem(problem, cloud, new_contacts, n_parts)
             it, ws = new_mpcc.transfer(mpcc, ws, it)
-            mpcc, index_sets = new_mpcc, new_sets
+            mpcc, index_sets, contact_sets = new_mpcc, new_sets, new_contacts
         history.append([i.copy() for i in index_sets])
         budget = opts.inner_iterations + opts.inner_iterations_growth * (k - 1)
         interrupt = None
@@ -408,6 +461,7 @@ def solve(
         # stay closed (the linearised complementarity pins them): that first plain QP
         # is infeasible, and proving it costs proxsuite its iteration cap.
         start_elastic = bool(grew and k > 1 and mpcc.index_penetration(it) > 0.0)
+        interrupt = _with_deadline(interrupt, t_start, opts.time_limit)
         sqp_res = solver.solve(mpcc, it, workspace=ws, max_iterations=budget, interrupt=interrupt,
                                shorten_interrupted=shorten_sinking, start_elastic=start_elastic)
         if sqp_res.status is Status.NUMERICAL_FAILURE:
@@ -430,12 +484,35 @@ def solve(
                      e.penetration, e.complementarity, e.balance, e.time)
         ended = sqp_res.ended_near_solution or sqp_res.status is Status.RELAXED
         if ended and penetration <= opts.penetration_tolerance:
-            # A stalled inner solve (within 10x the SQP tolerance) or one that stopped at a
-            # looser relaxation keeps its own status; it is a success only if the
-            # independent check passes with the tolerances of a converged solve at eps_min
-            # (_verified), which certifies the physics the same way.
-            status, success = sqp_res.status, True
-            message = "converged" if sqp_res.converged else f"inner solve {sqp_res.message}"
+            added = refine.deepest(it) if refine is not None else {}
+            if not added:
+                # A stalled inner solve (within 10x the SQP tolerance) or one that stopped at
+                # a looser relaxation keeps its own status; it is a success only if the
+                # independent check passes with the tolerances of a converged solve at
+                # eps_min (_verified), which certifies the physics the same way.
+                status, success = sqp_res.status, True
+                message = "converged" if sqp_res.converged else f"inner solve {sqp_res.message}"
+                break
+            # Samples between the cloud points penetrate: they join the cloud and the
+            # index sets of their steps, and the loop goes on.
+            # Like the oracle's time smoothing, each sample also joins the neighbouring
+            # steps' sets (a ridge that pokes in at one step is near at the next).
+            first = len(cloud)
+            cloud = np.vstack([cloud, np.array(list(added.values()))])
+            closest = ClosestPoints(cloud, problem.environment)
+            n_t = opts.oracle.time_smoothing if opts.oracle.kind.time_smoothing else 0
+            extra = [[] for _ in range(T)]
+            for j, t in enumerate(added):
+                for u in range(max(0, t - n_t), min(T, t + n_t + 1)):
+                    extra[u].append(first + j)
+            index_sets = [np.concatenate([s, np.asarray(e, dtype=np.int64)]) for s, e in zip(index_sets, extra)]
+            refined = True
+            if opts.verbose:
+                log.info("      mesh refinement: %d sample(s) deeper than %.1e m added (steps %s)",
+                         len(added), opts.penetration_tolerance, sorted(added))
+            continue
+        if opts.time_limit is not None and time.perf_counter() - t_start > opts.time_limit:
+            timed_out = f"time limit of {opts.time_limit:g} s reached after {k} outer iterations"
             break
         if not grew and k > 1:
             if ended:
@@ -445,9 +522,70 @@ def solve(
             if sqp_res.status is Status.INFEASIBLE:
                 status, message = Status.INFEASIBLE, f"inner problem locally infeasible: {sqp_res.message}"
                 break
-    result = _result(problem, mpcc, ws, it, index_sets, history, logs, closest, success, status, message,
-                     time.perf_counter() - t_start, cloud)
-    return _verified(problem, result, cloud, opts, object_mesh, environment_parts)
+    result = _result(problem, mpcc, ws, it, [c // n_parts for c in contact_sets], history, logs, closest,
+                     success, status, message, time.perf_counter() - t_start, cloud)
+    if n_parts > 1:
+        result.contact_parts = [c % n_parts for c in contact_sets]
+    result.refined_points = cloud[n_given:].copy()
+    if timed_out:
+        result.status, result.message = TIME_LIMIT, timed_out
+    return _verified(problem, result, cloud[:n_given], opts, object_mesh, environment_parts)
+
+
+def _inner_problem(problem: TrajectoryProblem, cloud: np.ndarray, contact_sets, n_parts: int) -> InnerMPCC:
+    """The inner MPCC of coded contact sets (``cloud index * n_parts + part``)."""
+    points = [cloud[c // n_parts] for c in contact_sets]
+    return InnerMPCC(problem, points, parts=[c % n_parts for c in contact_sets] if n_parts > 1 else None)
+
+
+def _contacts(problem: TrajectoryProblem, cloud: np.ndarray, index_sets, contact_sets, it: Iterate,
+              reach: float) -> list[np.ndarray]:
+    """Extend the coded contacts of each step (by appending) for its index points: each is
+    in contact with its nearest environment part and with every other part within
+    ``reach`` at the current pose. One part: the index sets."""
+    parts = problem.environment.contact_parts
+    n_parts = len(parts)
+    if n_parts == 1:
+        return [np.asarray(s, dtype=np.int64) for s in index_sets]
+    out = []
+    for t, (idx, old) in enumerate(zip(index_sets, contact_sets)):  # a loop over steps
+        idx = np.asarray(idx, dtype=np.int64)
+        if not len(idx):
+            out.append(old)
+            continue
+        world = cloud[idx] @ it.rotations[t].T + it.positions[t]
+        phi = np.stack([part.distance(world) for part in parts], axis=1)  # (n, parts)
+        near = (phi <= reach) | (np.arange(n_parts)[None, :] == phi.argmin(axis=1)[:, None])
+        codes = (idx[:, None] * n_parts + np.arange(n_parts)[None, :])[near]
+        fresh = codes[~np.isin(codes, old)]
+        _, first = np.unique(fresh, return_index=True)
+        out.append(np.concatenate([old, fresh[np.sort(first)]]))
+    return out
+
+
+class _MeshRefinement:
+    """Dense samples of the object's surface (and its vertices), checked at convergence."""
+
+    def __init__(self, mesh, environment, opts: StocsOptions):
+        from .geometry.pointcloud import sample_surface
+
+        samples = sample_surface(mesh, opts.mesh_refinement, seed=0)
+        self.points = np.ascontiguousarray(np.vstack([mesh.vertices, samples]), dtype=np.float64)
+        self.closest = ClosestPoints(self.points, environment)
+        self.environment = environment
+        self.tolerance = opts.penetration_tolerance
+
+    def deepest(self, it: Iterate) -> dict[int, np.ndarray]:
+        """Per step whose deepest sample is deeper than the tolerance (exact distance, the
+        grid being the broad phase), that sample (object frame)."""
+        phi, index = self.closest(it.rotations, it.positions)
+        out = {}
+        for t in np.flatnonzero(phi < -self.tolerance):  # a few steps
+            y = self.points[index[t]]
+            world = it.rotations[t] @ y + it.positions[t]
+            if self.environment.evaluate_exact(world[None])[0][0] < -self.tolerance:
+                out[int(t)] = y
+        return out
 
 
 def _verified(problem, result: StocsResult, cloud, opts, object_mesh, environment_parts) -> StocsResult:
@@ -474,6 +612,19 @@ def solve_task(task, options: StocsOptions | None = None,
                    environment_parts=task.environment_parts, progress=progress)
     result.provenance = Provenance.of(task, opts)
     return result
+
+
+def _with_deadline(interrupt, t_start: float, time_limit: float | None):
+    """``interrupt`` that also stops the inner solve once ``time_limit`` s have passed."""
+    if time_limit is None:
+        return interrupt
+
+    def timed(x: Iterate) -> str | None:
+        if time.perf_counter() - t_start > time_limit:
+            return f"time limit of {time_limit:g} s reached"
+        return interrupt(x) if interrupt is not None else None
+
+    return timed
 
 
 def sinking_test(closest: ClosestPoints, mpcc: InnerMPCC, limit: float, start_depth: float,
