@@ -25,8 +25,11 @@ environment (``PLAIN_RETRY_DEPTH``), with exponential back-off after failed retr
 stage whose elastic QPs stop reducing the merit is stopped as locally infeasible, so that
 the STOCS loop can grow the index set instead.
 
-Complementarity ``0 <= a _|_ b >= 0`` is relaxed to ``a b <= eps`` (Scholtes) and eps is
-driven down a geometric schedule to ``eps_min``, each stage warm-started from the last.
+Complementarity ``0 <= a _|_ b >= 0`` is relaxed to ``a b <= eps s_ab`` (Scholtes, eps
+dimensionless, ``s_ab`` the pair's unit: :class:`ScholtesOptions`) and eps is driven down a
+geometric schedule to ``eps_min``, each stage warm-started from the last, with polishing
+(:meth:`SQPSolver.solve`). Outcomes other than CONVERGED are labelled as such (``STALLED``
+near a solution, ``RELAXED`` short of ``eps_min``): see :class:`Status`.
 """
 
 from __future__ import annotations
@@ -163,8 +166,8 @@ PLAIN_RETRY_DEPTH = 1e-3
 #: A tightening stage (warm-started from a converged looser one) is stopped when its last
 #: ``SQPOptions.stall_window`` QPs reduced the l1 merit by less than this fraction: near a
 #: solution the SQP converges superlinearly, and on box_pivot the stage at eps 1e-6 crept at
-#: 4-8 % per QP for 14 QPs (3.2 s) without getting there. Checked on the tasks not used to
-#: tune it: see tools/bench_contact_gaps.py and the report of issue 12.
+#: 4-8 % per QP for 14 QPs (3.2 s) without getting there. Not yet varied on tasks other
+#: than box_pivot (issue 12): on the 7 tasks that reach eps_min it did not stop a stage.
 TIGHTENING_DECREASE = 0.5
 
 #: Halvings of a step flagged by the caller's ``interrupt`` test before giving up on it.
