@@ -45,6 +45,7 @@ from .oracle import ClosestPoints, OracleOptions, select, support_points
 from .problem import TrajectoryProblem
 from .provenance import Provenance
 from .sqp import IterationLog, SQPOptions, SQPSolver, Status, residuals
+from .verify import LOADED_GAP_TOLERANCE
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +85,11 @@ class StocsOptions:
             44 / 13.9 s without (book_wall_pivot 4 outer iterations instead of 2). Kept for
             the deep sinking it prevents; the mesh tasks never sink that deep.
             Default 1e-2.
+        loaded_gap_tolerance: widest gap, m, that a contact force above 1 % of the weight
+            may act across in a successful plan (:mod:`stocs_pin.verify`). Default
+            ``LOADED_GAP_TOLERANCE`` = 5e-5 (0.05 mm: forces only where the object touches);
+            ``inf`` only reports it, for solves with a looser relaxation than the default
+            (e.g. :data:`~stocs_pin.sqp.PAPER_SCHOLTES`), which must say so.
         second_contact_reach: an index point is in contact with its nearest environment
             part and, when the environment has several (``contact_parts``: a union's
             parts), with each other part it is within this distance of, m; each contact has
@@ -114,6 +120,7 @@ class StocsOptions:
     penetration_tolerance: float = 1e-3
     support_points: int = 1
     exchange_penetration: float = 1e-2
+    loaded_gap_tolerance: float = LOADED_GAP_TOLERANCE
     second_contact_reach: float = 2e-3
     mesh_refinement: float = 1e-3
     time_limit: float | None = None
@@ -131,6 +138,8 @@ class StocsOptions:
             raise ValueError(f"inner_iterations_growth must be >= 0, got {self.inner_iterations_growth}")
         if not self.penetration_tolerance > 0:
             raise ValueError(f"penetration_tolerance must be > 0, got {self.penetration_tolerance}")
+        if not self.loaded_gap_tolerance > 0:  # NaN fails too
+            raise ValueError(f"loaded_gap_tolerance must be > 0, got {self.loaded_gap_tolerance}")
         if not (np.isfinite(self.second_contact_reach) and self.second_contact_reach >= 0):
             raise ValueError(f"second_contact_reach must be a distance >= 0 m, got {self.second_contact_reach}")
         if not (np.isfinite(self.mesh_refinement) and self.mesh_refinement >= 0):
@@ -473,10 +482,16 @@ def solve(
             e = logs[-1]
             log.info("%5d %8.2f %5d %10.2e %10.2e %10.2e %7.2fs", k, e.index_points, e.sqp_iterations,
                      e.penetration, e.complementarity, e.balance, e.time)
-        if sqp_res.converged and penetration <= opts.penetration_tolerance:
+        ended = sqp_res.ended_near_solution or sqp_res.status is Status.RELAXED
+        if ended and penetration <= opts.penetration_tolerance:
             added = refine.deepest(it) if refine is not None else {}
             if not added:
-                status, message, success = Status.CONVERGED, "converged", True
+                # A stalled inner solve (within 10x the SQP tolerance) or one that stopped at
+                # a looser relaxation keeps its own status; it is a success only if the
+                # independent check passes with the tolerances of a converged solve at
+                # eps_min (_verified), which certifies the physics the same way.
+                status, success = sqp_res.status, True
+                message = "converged" if sqp_res.converged else f"inner solve {sqp_res.message}"
                 break
             # Samples between the cloud points penetrate: they join the cloud and the
             # index sets of their steps, and the loop goes on.
@@ -500,7 +515,7 @@ def solve(
             timed_out = f"time limit of {opts.time_limit:g} s reached after {k} outer iterations"
             break
         if not grew and k > 1:
-            if sqp_res.converged:
+            if ended:
                 status, message = Status.INFEASIBLE, (
                     f"stalled: whole-cloud penetration {penetration:.2e} m but the oracle found no new point")
                 break
@@ -580,9 +595,11 @@ def _verified(problem, result: StocsResult, cloud, opts, object_mesh, environmen
     physics = check(problem, result, cloud, opts, mesh=object_mesh, environment_parts=environment_parts)
     result.verification = physics.summary()
     if result.success and not physics.passes():
-        result.success, result.status = False, CHECK_FAILED
-        result.message = "converged, but the independent check failed: " + "; ".join(
+        result.message = f"{result.status}, but the independent check failed: " + "; ".join(
             str(f) for f in physics.failures())
+        result.success, result.status = False, CHECK_FAILED
+    elif result.success and result.status in (Status.STALLED.value, Status.RELAXED.value):
+        result.message += "; the independent check passed with the tolerances of a converged solve"
     return result
 
 

@@ -84,8 +84,10 @@ def test_time_limit_interrupts_the_inner_solve():
 
 
 def test_max_outer_caps_the_outer_loop(capsys):
-    """box_step converges in 2 outer iterations; capped at 1 it stops at the cap, exit 1."""
-    assert main(["solve", "box_step", "--max-outer", "1"]) == 1
+    """box_push with MVO needs several outer iterations (one point per step cannot hold the
+    box); capped at 1 it stops at the cap, exit 1. (box_step, used before, now ends its
+    first outer iteration at a looser relaxation: issue 12.)"""
+    assert main(["solve", "box_push", "--oracle", "MVO", "--max-outer", "1"]) == 1
     out = capsys.readouterr().out
     assert "at most 1 outer iterations" in out
     assert "success     False (iteration_limit: outer iteration limit reached)" in out

@@ -13,6 +13,12 @@ from stocs_pin.verify import check
 MESH_TASKS = ["box_board", "box_wall", "box_corner", "box_shelf", "cylinder_wall", "book_wall_pivot"]
 
 
+#: Mesh tasks on which the default homotopy does not reach true contact (issue 12): the
+#: plan stops at eps 1e-4 and fails the loaded-gap goal. Strict xfail: move a task out once
+#: it passes.
+NOT_YET_IN_CONTACT = {"cylinder_wall", "book_wall_pivot"}
+
+
 @pytest.fixture(scope="module", params=MESH_TASKS)
 def solved(request):
     task = load_builtin(request.param)
@@ -22,6 +28,9 @@ def solved(request):
 
 def test_mesh_task_solves_and_the_physics_holds(solved):
     task, options, result = solved
+    if task.name in NOT_YET_IN_CONTACT:
+        assert not result.success and "widest_loaded_gap" in result.message, result.message
+        pytest.xfail(f"issue 12: {task.name} does not reach true contact: {result.message[:160]}")
     pb = task.problem
     assert all(p.kind == "mesh" for p in task.environment_parts)
     assert result.success, result.message

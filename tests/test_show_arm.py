@@ -18,7 +18,8 @@ import umsgpack
 
 from stocs_pin.cli import main
 from stocs_pin.robot import Arm, map_to_robot, plan_mismatch
-from stocs_pin.stocs import solve_task
+from stocs_pin.sqp import PAPER_SCHOLTES, SQPOptions
+from stocs_pin.stocs import solve_task, stocs_options_for
 from stocs_pin.tasks import load_builtin
 from stocs_pin.viz import scene_for_result
 from stocs_pin.viz.browser import CameraView
@@ -35,7 +36,10 @@ def mapped(panda):
     out = {}
     for name in ("box_push", "box_pivot"):
         task = load_builtin(name)
-        result = solve_task(task)
+        # About the arm, not contact quality: the loose relaxation (issue 12: the default
+        # homotopy does not reach true contact on box_pivot yet).
+        result = solve_task(task, stocs_options_for(
+            task, sqp=SQPOptions(scholtes=PAPER_SCHOLTES), loaded_gap_tolerance=float("inf")))
         assert result.success, result.message
         plan = map_to_robot(result, task, panda)
         assert plan.ok, plan.message
