@@ -648,3 +648,25 @@ def test_the_independent_check_rejects_a_bad_plan(panda, solved):
     good.tau = good.tau + 1e-6
     with pytest.raises(AssertionError):
         _check_plan_independently(good, task, result, panda)
+
+
+def test_every_builtin_arm_table_maps_onto_the_panda(panda):
+    """Every built-in task that carries [arm] data is executable by the Panda at that base:
+    reached, within joint, velocity and torque limits, no collision."""
+    from stocs_pin.stocs import solve_task
+    from stocs_pin.tasks import builtin_tasks
+
+    with_arm = [n for n in builtin_tasks() if load_builtin(n).arm is not None]
+    assert {"box_push", "box_pivot", "box_board", "box_shelf"} <= set(with_arm)
+    for name in ("box_board", "box_shelf"):  # the mesh tasks (the others are tested above)
+        task = load_builtin(name)
+        result = solve_task(task)
+        assert result.success, (name, result.message)
+        plan = map_to_robot(result, task, panda, task.arm.base)
+        assert plan.ok, (name, plan.message)
+        # Independently: forward kinematics of the returned joints puts the tool where the
+        # patch is, at every step.
+        for q, target in zip(plan.q, plan.targets):
+            oMtool = plan.base * panda.tool_placement(q)
+            err = pin.log6(oMtool.actInv(pin.XYZQUATToSE3(target))).vector
+            assert np.abs(err).max() < 1e-4, (name, err)
