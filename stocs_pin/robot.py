@@ -93,7 +93,6 @@ from __future__ import annotations
 
 import difflib
 import enum
-import json
 import math
 import os
 import time
@@ -104,7 +103,7 @@ import coal
 import numpy as np
 import pinocchio as pin
 
-from .fileio import atomic_write
+from .fileio import load_pair, save_pair
 
 __all__ = [
     "ARM_PLAN_FORMAT",
@@ -1127,9 +1126,6 @@ class ArmPlan:
     def save(self, path: str | os.PathLike) -> tuple[Path, Path]:
         """Write ``path.npz`` (arrays) and ``path.json`` (summary and per-step report)
         atomically, no pickle."""
-        base = Path(path)
-        if base.suffix in (".npz", ".json"):
-            base = base.with_suffix("")
         arrays = {
             "q": self.q,
             "tau": self.tau,
@@ -1139,30 +1135,11 @@ class ArmPlan:
         }
         if self.tau_dynamic is not None:
             arrays["tau_dynamic"] = self.tau_dynamic
-        npz_path, json_path = base.with_suffix(".npz"), base.with_suffix(".json")
-        atomic_write(npz_path, lambda f: np.savez(f, **arrays))
-        atomic_write(json_path, lambda f: f.write(json.dumps(self.summary(), indent=2).encode()))
-        return npz_path, json_path
+        return save_pair(path, arrays, self.summary())
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> ArmPlan:
-        base = Path(path)
-        if base.suffix in (".npz", ".json"):
-            base = base.with_suffix("")
-        npz_path, json_path = base.with_suffix(".npz"), base.with_suffix(".json")
-        for p in (npz_path, json_path):
-            if not p.is_file():
-                raise FileNotFoundError(f"arm plan file {p} does not exist")
-        try:
-            summary = json.loads(json_path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{json_path}: not valid JSON ({exc})") from None
-        if summary.get("format") != ARM_PLAN_FORMAT:
-            raise ValueError(
-                f"{json_path}: key 'format' must be {ARM_PLAN_FORMAT!r}, got {summary.get('format')!r}"
-            )
-        with np.load(npz_path, allow_pickle=False) as data:
-            d = {k: data[k] for k in data.files}
+        summary, d, _, _ = load_pair(path, "arm plan", (ARM_PLAN_FORMAT,))
         steps = []
         for s in summary["steps"]:
             s = dict(s)

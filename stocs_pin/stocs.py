@@ -27,11 +27,9 @@ Two additions to the paper's loop (both can be switched off in :class:`StocsOpti
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import time
-import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -39,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .fileio import atomic_write
+from .fileio import load_pair, save_pair
 from .mpcc import InnerMPCC, Iterate
 from .oracle import ClosestPoints, OracleOptions, select, support_points
 from .problem import TrajectoryProblem
@@ -248,10 +246,6 @@ class StocsResult:
 
         Ragged per-step lists are stored concatenated with their offsets.
         """
-        base = Path(path)
-        if base.suffix in (".npz", ".json"):
-            base = base.with_suffix("")
-        base.parent.mkdir(parents=True, exist_ok=True)
         arrays = {
             "pose_array": self.pose_array,
             "twists": self.twists,
@@ -267,10 +261,7 @@ class StocsResult:
         flat_hist = [idx for outer in self.index_history for idx in outer]
         arrays.update(_pack("index_history", flat_hist))
         arrays["index_history_steps"] = np.array([len(o) for o in self.index_history], dtype=np.int64)
-        npz_path, json_path = base.with_suffix(".npz"), base.with_suffix(".json")
-        atomic_write(npz_path, lambda f: np.savez(f, **arrays))
-        atomic_write(json_path, lambda f: f.write(json.dumps(self.summary(), indent=2).encode()))
-        return npz_path, json_path
+        return save_pair(path, arrays, self.summary())
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> StocsResult:
@@ -279,28 +270,7 @@ class StocsResult:
         Raises FileNotFoundError when a file is missing and ValueError naming the file and
         key when one is corrupt, truncated or incomplete.
         """
-        base = Path(path)
-        if base.suffix in (".npz", ".json"):
-            base = base.with_suffix("")
-        npz_path, json_path = base.with_suffix(".npz"), base.with_suffix(".json")
-        for p in (npz_path, json_path):
-            if not p.is_file():
-                raise FileNotFoundError(f"result file {p} does not exist")
-        try:
-            summary = json.loads(json_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise ValueError(f"{json_path}: not valid JSON ({exc})") from exc
-        if not isinstance(summary, dict):
-            raise ValueError(f"{json_path}: must hold a JSON object, got {type(summary).__name__}")
-        fmt = summary.get("format")
-        if fmt not in READABLE_RESULT_FORMATS:
-            raise ValueError(f"{json_path}: key 'format' must be one of {list(READABLE_RESULT_FORMATS)}, "
-                             f"got {fmt!r}")
-        try:
-            with np.load(npz_path, allow_pickle=False) as data:
-                d = {k: data[k] for k in data.files}
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-            raise ValueError(f"{npz_path}: not a readable result archive ({type(exc).__name__}: {exc})") from exc
+        summary, d, npz_path, json_path = load_pair(path, "result", READABLE_RESULT_FORMATS)
         try:
             return cls._from_parts(summary, d, json_path)
         except KeyError as exc:
