@@ -383,7 +383,6 @@ def solve(
     closest = ClosestPoints(cloud, problem.environment)
     refine = _MeshRefinement(object_mesh, problem.environment, opts) \
         if object_mesh is not None and opts.mesh_refinement > 0 else None
-    refined = False
     T = problem.n_steps
     index_sets = [np.zeros(0, dtype=np.int64) for _ in range(T)]
     # Contacts per step, coded ``cloud index * n_parts + part``: with several environment
@@ -413,8 +412,7 @@ def solve(
         if opts.support_points and sqp_res is not None and _ended_infeasible(sqp_res):
             new_sets = _add_support_points(opts, problem, mpcc, ws, it, closest, new_sets)
         new_contacts = _contacts(problem, cloud, new_sets, contact_sets, it, opts.second_contact_reach)
-        grew = refined or any(len(n) > len(o) for n, o in zip(new_contacts, contact_sets))
-        refined = False
+        grew = any(len(n) > len(o) for n, o in zip(new_contacts, contact_sets))
         if grew or k == 1:
             new_mpcc = _inner_problem(problem, cloud, new_contacts, n_parts)
             it, ws = new_mpcc.transfer(mpcc, ws, it)
@@ -463,20 +461,10 @@ def solve(
                 status, success = sqp_res.status, True
                 message = "converged" if sqp_res.converged else f"inner solve {sqp_res.message}"
                 break
-            # Samples between the cloud points penetrate: they join the cloud and the
-            # index sets of their steps, and the loop goes on.
-            # Like the oracle's time smoothing, each sample also joins the neighbouring
-            # steps' sets (a ridge that pokes in at one step is near at the next).
-            first = len(cloud)
-            cloud = np.vstack([cloud, np.array(list(added.values()))])
+            # Samples between the cloud points penetrate: they join the cloud and the index
+            # sets (the next oracle round sees the sets grown and rebuilds the problem).
+            cloud, index_sets = refine.extend(cloud, index_sets, added)
             closest = ClosestPoints(cloud, problem.environment)
-            n_t = opts.oracle.time_smoothing if opts.oracle.kind.time_smoothing else 0
-            extra = [[] for _ in range(T)]
-            for j, t in enumerate(added):
-                for u in range(max(0, t - n_t), min(T, t + n_t + 1)):
-                    extra[u].append(first + j)
-            index_sets = [np.concatenate([s, np.asarray(e, dtype=np.int64)]) for s, e in zip(index_sets, extra)]
-            refined = True
             if opts.verbose:
                 log.info("      mesh refinement: %d sample(s) deeper than %.1e m added (steps %s)",
                          len(added), opts.penetration_tolerance, sorted(added))
@@ -537,17 +525,21 @@ class _MeshRefinement:
     """Dense samples of the object's surface (and its vertices), checked at convergence."""
 
     def __init__(self, mesh, environment, opts: StocsOptions):
-        from .geometry.pointcloud import sample_surface
-
-        samples = sample_surface(mesh, opts.mesh_refinement, seed=0)
-        self.points = np.ascontiguousarray(np.vstack([mesh.vertices, samples]), dtype=np.float64)
-        self.closest = ClosestPoints(self.points, environment)
+        self.mesh, self.spacing = mesh, opts.mesh_refinement
         self.environment = environment
         self.tolerance = opts.penetration_tolerance
+        self.time_smoothing = opts.oracle.time_smoothing if opts.oracle.kind.time_smoothing else 0
+        self.closest = None  # built at the first convergence: a solve that never converges needs none
 
     def deepest(self, it: Iterate) -> dict[int, np.ndarray]:
         """Per step whose deepest sample is deeper than the tolerance (exact distance, the
         grid being the broad phase), that sample (object frame)."""
+        if self.closest is None:
+            from .geometry.pointcloud import sample_surface
+
+            samples = sample_surface(self.mesh, self.spacing, seed=0)
+            self.points = np.ascontiguousarray(np.vstack([self.mesh.vertices, samples]), dtype=np.float64)
+            self.closest = ClosestPoints(self.points, self.environment)
         phi, index = self.closest(it.rotations, it.positions)
         out = {}
         for t in np.flatnonzero(phi < -self.tolerance):  # a few steps
@@ -556,6 +548,18 @@ class _MeshRefinement:
             if self.environment.evaluate_exact(world[None])[0][0] < -self.tolerance:
                 out[int(t)] = y
         return out
+
+    def extend(self, cloud: np.ndarray, index_sets, added: dict[int, np.ndarray]):
+        """``(cloud, index_sets)`` with the ``added`` samples appended to the cloud and to
+        the sets of their steps and, like the oracle's time smoothing, of the neighbouring
+        steps (a ridge that pokes in at one step is near at the next)."""
+        first, T = len(cloud), len(index_sets)
+        extra = [[] for _ in range(T)]
+        for j, t in enumerate(added):
+            for u in range(max(0, t - self.time_smoothing), min(T, t + self.time_smoothing + 1)):
+                extra[u].append(first + j)
+        sets = [np.concatenate([s, np.asarray(e, dtype=np.int64)]) for s, e in zip(index_sets, extra)]
+        return np.vstack([cloud, np.array(list(added.values()))]), sets
 
 
 def _verified(problem, result: StocsResult, cloud, opts, object_mesh, environment_parts) -> StocsResult:
