@@ -1621,6 +1621,10 @@ def replan_for_robot(
     limits: list[np.ndarray] = []
     rounds = 0
     current = None
+
+    def outcome(success: bool, message: str) -> ReplanResult:
+        return ReplanResult(plan, result, success, rounds, limits, message)
+
     while True:
         torque_bad = [s for s in plan.steps if s.torque_ratio > 1.0]
         other_bad = [s for s in plan.steps if not s.ok and s.torque_ratio <= 1.0]
@@ -1630,38 +1634,22 @@ def replan_for_robot(
                 if rounds
                 else "torques fit without re-planning"
             )
-            return ReplanResult(plan, result, True, rounds, limits, f"{msg}: {plan.message}")
+            return outcome(True, f"{msg}: {plan.message}")
         if not torque_bad or other_bad:
-            return ReplanResult(
-                plan,
-                result,
-                False,
-                rounds,
-                limits,
-                f"cannot: the arm fails for reasons other than torque: {plan.message}",
-            )
+            return outcome(False, f"cannot: the arm fails for reasons other than torque: {plan.message}")
         if rounds >= max_rounds:
-            return ReplanResult(
-                plan,
-                result,
-                False,
-                rounds,
-                limits,
-                f"cannot: torques still exceed the limits after {rounds} re-plans: {plan.message}",
+            return outcome(
+                False, f"cannot: torques still exceed the limits after {rounds} re-plans: {plan.message}"
             )
         limit, reason = robot_force_limit(plan, result, task, arm, safety)
         if reason:
-            return ReplanResult(plan, result, False, rounds, limits, f"cannot: {reason}")
+            return outcome(False, f"cannot: {reason}")
         current = limit if current is None else np.minimum(current, limit)
         current = np.minimum(current, task.problem.bounds.force[1])
         if np.any(current <= task.problem.bounds.force[0]) or np.any(current <= 0):
             t = int(np.argmin(current))
-            return ReplanResult(
-                plan,
-                result,
+            return outcome(
                 False,
-                rounds,
-                limits,
                 f"cannot: the arm allows only {current[t]:.3g} N per force component at "
                 f"step {t}, not above the task's lower force bound {task.problem.bounds.force[0]} N",
             )
@@ -1670,12 +1658,8 @@ def replan_for_robot(
         rounds += 1
         result = solve(problem, task.points, stocs_options)
         if not result.success:
-            return ReplanResult(
-                plan,
-                result,
+            return outcome(
                 False,
-                rounds,
-                limits,
                 f"cannot: STOCS finds no plan with the robot force bounded by "
                 f"{np.round(current, 3).tolist()} N ({result.status}: {result.message})",
             )
