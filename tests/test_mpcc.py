@@ -44,6 +44,25 @@ def random_iterate(mpcc, rng):
     return it, ws
 
 
+def assert_jacobians_match_central_differences(mpcc, it, ws, frame_derivatives, eps=1e-3):
+    """Every equality and inequality row of ``mpcc.linearize`` at ``it`` against central
+    differences; with ``frame_derivatives`` the frames follow the perturbed points."""
+    _, J_eq, _, J_in, _, _ = mpcc.linearize(ws, it, eps)
+
+    def rows(step, which):
+        moved = mpcc.retract(it, step, 1.0)
+        frames = ws
+        if frame_derivatives:
+            frames = mpcc.new_workspace()
+            frames.helper_axis = ws.helper_axis.copy()
+            mpcc.refresh_frames(frames, moved)
+        return mpcc.evaluate(frames, moved, eps)[which]
+
+    n = mpcc.layout.size
+    assert relative_error(J_eq.toarray(), central_jacobian(lambda d: rows(d, 0), n)) <= 1e-6
+    assert relative_error(J_in.toarray(), central_jacobian(lambda d: rows(d, 1), n)) <= 1e-6
+
+
 @pytest.mark.parametrize("env", [HalfSpace(), Ball([0.0, 0.0, -1.0], 1.0)], ids=["plane", "ball"])
 @pytest.mark.parametrize("sliding", [True, False])
 @pytest.mark.parametrize("quasi_dynamic", [True, False])
@@ -56,21 +75,7 @@ def test_jacobians_match_central_differences(env, sliding, quasi_dynamic, frame_
     mpcc = InnerMPCC(pb, [rng.normal(size=(n, 3)) * 0.05 for n in (2, 0, 3, 1)],
                      frame_derivatives=frame_derivatives)
     it, ws = random_iterate(mpcc, rng)
-    eps = 1e-3
-    _, J_eq, _, J_in, _, _ = mpcc.linearize(ws, it, eps)
-
-    def rows(step, which):
-        moved = mpcc.retract(it, step, 1.0)
-        frames = ws
-        if frame_derivatives:  # the frames follow the perturbed points
-            frames = mpcc.new_workspace()
-            frames.helper_axis = ws.helper_axis.copy()
-            mpcc.refresh_frames(frames, moved)
-        return mpcc.evaluate(frames, moved, eps)[which]
-
-    n = mpcc.layout.size
-    assert relative_error(J_eq.toarray(), central_jacobian(lambda d: rows(d, 0), n)) <= 1e-6
-    assert relative_error(J_in.toarray(), central_jacobian(lambda d: rows(d, 1), n)) <= 1e-6
+    assert_jacobians_match_central_differences(mpcc, it, ws, frame_derivatives)
 
 
 def test_layout_is_a_partition_and_banded():
@@ -212,18 +217,4 @@ def test_jacobians_with_one_contact_per_environment_part(frame_derivatives):
     for j, part in enumerate(env.parts):
         rows = mpcc.part == j
         np.testing.assert_allclose(ws.normals[rows], part.evaluate(world[rows])[1], atol=1e-12)
-    eps = 1e-3
-    _, J_eq, _, J_in, _, _ = mpcc.linearize(ws, it, eps)
-
-    def rows(step, which):
-        moved = mpcc.retract(it, step, 1.0)
-        frames = ws
-        if frame_derivatives:
-            frames = mpcc.new_workspace()
-            frames.helper_axis = ws.helper_axis.copy()
-            mpcc.refresh_frames(frames, moved)
-        return mpcc.evaluate(frames, moved, eps)[which]
-
-    n = mpcc.layout.size
-    assert relative_error(J_eq.toarray(), central_jacobian(lambda d: rows(d, 0), n)) <= 1e-6
-    assert relative_error(J_in.toarray(), central_jacobian(lambda d: rows(d, 1), n)) <= 1e-6
+    assert_jacobians_match_central_differences(mpcc, it, ws, frame_derivatives)
