@@ -413,7 +413,15 @@ class Complementarity(ConstraintBlock):
             jac.add(rows[:, None], ca[:, None], q.z[cb][:, None, None])
             jac.add(rows[:, None], cb[:, None], q.z[ca][:, None, None])
         scale = self.pair_scale(model)
-        return BlockValues(values, 1.0 / scale, np.full(n, -INF), q.eps * scale)
+        upper = q.eps * scale
+        pinned = q.ws.fixed_zero
+        if pinned is not None:
+            # A pair with a member pinned at 0 (polishing) is exact. Its linearised row
+            # would tie the other member to the pinned one's current value (b0 da + a0 db
+            # <= eps - a0 b0 with da = -a0 leaves a0 db <= eps: a contact whose force is
+            # being removed could not open), so it is dropped.
+            upper = np.where(pinned[ca] | pinned[cb], INF, upper)
+        return BlockValues(values, 1.0 / scale, np.full(n, -INF), upper)
 
 
 class RobotCone(ConstraintBlock):

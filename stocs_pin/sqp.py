@@ -28,7 +28,9 @@ the STOCS loop can grow the index set instead.
 Complementarity ``0 <= a _|_ b >= 0`` is relaxed to ``a b <= eps s_ab`` (Scholtes, eps
 dimensionless, ``s_ab`` the pair's unit: :class:`ScholtesOptions`) and eps is driven down a
 geometric schedule to ``eps_min``, each stage warm-started from the last, with polishing
-(:meth:`SQPSolver.solve`). Outcomes other than CONVERGED are labelled as such (``STALLED``
+(:meth:`SQPSolver.solve`): which of the points near a contact carry its load is chosen by an
+LP at fixed motion, since the linearised complementarity cannot move load off a point and
+open its gap in one step (:meth:`SQPSolver._shed_loads`). Outcomes other than CONVERGED are labelled as such (``STALLED``
 near a solution, ``RELAXED`` short of ``eps_min``): see :class:`Status`.
 """
 
@@ -43,6 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import proxsuite
 import scipy.sparse as sp
+from scipy.optimize import linprog
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from .constraints import Complementarity
@@ -101,13 +104,15 @@ class ScholtesOptions:
         reduction: factor between stages, in (0, 1). Default 0.01 (stages 1e-2, 1e-4, 1e-6).
         stage_tolerance: scaled feasibility tolerance of the intermediate stages (looser
             than the final one, since they only warm-start the next). Default 1e-5.
-        polish: after a converged intermediate stage with eps <= polish_below, pin the
-            clearly identified member of each pair at zero (:data:`POLISH_RATIO`) and solve
-            the rest at eps_min, skipping the remaining stages when that works. Default True.
+        polish: after a converged intermediate stage with eps <= polish_below, move the
+            load onto the points that can carry it in true contact, pin the unloaded ones
+            (:meth:`SQPSolver._shed_loads`) and solve the rest at eps_min, skipping the
+            remaining stages when that works. Default True.
         polish_below: largest eps at which polishing is tried. Default 1e-4: from 1e-2
             the jump to eps_min was infeasible on box_push (ambiguous pairs at 1e-2 cannot
             drop 1e4 times in one linearisation), a wasted QP per solve.
-        polish_iterations: QP budget of one polishing attempt. Default 3.
+        polish_iterations: polishing rounds (one QP each, :meth:`SQPSolver._polish`).
+            Default 6: the built-in tasks that polish needed 1-4 (box_step, cylinder_wall 4).
     """
 
     eps_initial: float = 1e-2
@@ -116,7 +121,7 @@ class ScholtesOptions:
     stage_tolerance: float = 1e-5
     polish: bool = True
     polish_below: float = 1e-4
-    polish_iterations: int = 3
+    polish_iterations: int = 6
 
     def __post_init__(self):
         if not (0 < self.eps_min <= self.eps_initial):
@@ -169,6 +174,15 @@ PLAIN_RETRY_DEPTH = 1e-3
 #: 4-8 % per QP for 14 QPs (3.2 s) without getting there. Not yet varied on tasks other
 #: than box_pivot (issue 12): on the 7 tasks that reach eps_min it did not stop a stage.
 TIGHTENING_DECREASE = 0.5
+
+#: A point to which the load-shedding LP (:meth:`SQPSolver._shed_loads`) leaves at most this
+#: fraction of the weight is unloaded and pinned. Chosen on box_pivot; held out: the other
+#: built-in tasks and the paper's (README, issue-12 note).
+SHED_LOAD = 1e-4
+
+#: l1 cost (per unit of force / weight) of changing a force in the load-shedding LP, against
+#: gap costs ``phi / L`` of 1e-5 and more: it only breaks ties (touching points, robot forces).
+SHED_CHANGE = 1e-7
 
 #: Halvings of a step flagged by the caller's ``interrupt`` test before giving up on it.
 INTERRUPT_HALVINGS = 8
@@ -481,9 +495,10 @@ class SQPSolver:
         """Solve ``mpcc`` from ``iterate`` down the Scholtes schedule.
 
         After each converged intermediate stage with ``eps <= scholtes.polish_below`` the
-        solver tries to *polish*: it pins the clearly smaller member (relative to its typical
-        magnitude) of each complementarity pair at zero and solves the rest at ``eps_min``;
-        on success the remaining stages are skipped, else the schedule goes on.
+        solver tries to *polish* (:meth:`_polish`): rounds of moving the load onto the points
+        that can carry it in true contact (an LP at fixed motion, :meth:`_shed_loads`),
+        pinning the unloaded ones and one SQP step at ``eps_min``; on success the remaining
+        stages are skipped, else the schedule goes on from the unpolished iterate.
 
         Args:
             mpcc: the inner problem.
@@ -534,15 +549,7 @@ class SQPSolver:
             # Polishing jumps from an intermediate stage straight to eps_min; once the final
             # stage has converged there is nothing left to gain.
             if opts.scholtes.polish and not final and eps <= opts.scholtes.polish_below and run.budget > run.used:
-                ws.fixed_zero = self._polish_mask(mpcc, it)
-                try:
-                    # Pinned pairs are exact; the ambiguous rest goes straight to eps_min.
-                    p_status, _, p_it = self._run_stage(
-                        mpcc, ws, it, schedule[-1], opts.tolerance, run, limit=opts.scholtes.polish_iterations,
-                        elastic=False,  # an infeasible pinned problem means a wrong guess: give up
-                    )
-                finally:
-                    ws.fixed_zero = None
+                p_status, p_it = self._polish(mpcc, ws, it, schedule[-1], run)
                 # Accepted only as a converged solve at eps_min (pinned members at 0 are the
                 # variable bounds): no other tolerance than the final stage's.
                 if p_status is Status.CONVERGED and pairs_within(mpcc, p_it, schedule[-1], opts.tolerance):
@@ -584,6 +591,124 @@ class SQPSolver:
         mask[a[clear & a_smaller]] = True
         mask[b[clear & ~a_smaller]] = True
         return mask
+
+    def _polish(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps_min: float, run: _Run):
+        """Polishing rounds from a converged stage: each round moves the load onto the points
+        that can carry it with true contact (:meth:`_shed_loads`, else the clearly identified
+        pairs of :meth:`_polish_mask`), pins the rest, and takes one SQP step at ``eps_min``
+        (elastic if the linearisation is infeasible). The choice is remade every round, as
+        the step closes some gaps and opens others. Returns ``(status, iterate)`` of the last
+        round: CONVERGED means feasible at ``eps_min`` with the round's pins (which are
+        complementary: the pinned members are zero)."""
+        status = Status.INFEASIBLE
+        for _ in range(self.options.scholtes.polish_iterations):
+            shed = self._shed_loads(mpcc, ws, it)
+            if shed is not None:
+                it, ws.fixed_zero = shed
+            else:
+                ws.fixed_zero = self._polish_mask(mpcc, it)
+            try:
+                status, _, it = self._run_stage(mpcc, ws, it, eps_min, self.options.tolerance, run, limit=1)
+            finally:
+                ws.fixed_zero = None
+            if status is not Status.ITERATION_LIMIT or run.used >= run.budget:
+                break
+        return status, it
+
+    def _shed_loads(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate) -> tuple[Iterate, np.ndarray] | None:
+        """Move the contact load onto the points that touch, at fixed motion; pin the rest.
+
+        A relaxed stage leaves forces spread over points at small gaps in inverse proportion
+        to them (``lam phi ~ eps``). Which of them can carry the load with true contact is a
+        combinatorial choice that the linearised complementarity cannot make: at
+        ``(lam0, phi0) > 0`` its row ``phi0 dlam + lam0 dphi <= eps - lam0 phi0`` lets a
+        point shed its force only if its gap does not open (box_pivot: three points 0, 24
+        and 34 um under a pivot edge, non-collinear, so not all can close; the 1e-6 stage
+        crept at 7 % per QP for 45 QPs). At the poses and twists of ``it`` the balance is
+        linear in the forces, so one LP (HiGHS) chooses: the contact, robot and friction
+        forces that keep each step's balance residual, the friction pyramids and the force
+        bounds, minimising the sum of the complementarity products (the work across gaps,
+        and with sliding friction the work along the slip).
+        Points left without load are pinned at ``lam_n = lam_f = s_cone = 0`` and their
+        complementarity rows drop (:class:`~stocs_pin.constraints.Complementarity`), so
+        their gaps may open.
+
+        Returns ``(iterate with the new forces and consistent slacks, mask of pinned
+        variables)``, or None when no point is unloaded or the LP fails.
+        """
+        L = mpcc.layout
+        if not L.n_points:
+            return None
+        pb = mpcc.problem
+        z = it.values
+        mpcc.refresh_frames(ws, it)
+        _, Jeq, _, _, _, _ = mpcc.linearize(ws, it, self.options.scholtes.eps_min)
+        es, _ = mpcc.row_scales(ws)
+        k = L.n_edges
+        lam_n, lam_f = L.point(L.LAM_N), L.point(L.LAM_F)
+        robot = L.robot().reshape(-1, k + 1) if L.n_robot else np.zeros((0, k + 1), dtype=np.int64)
+        cols = np.concatenate([lam_n, lam_f.ravel(), robot.ravel()])
+        n, n_pts = len(cols), L.n_points
+        force = mpcc.force_scale
+        bal = mpcc.rows["balance"].slice
+        # Balance rows restricted to the forces (x = forces / weight); their products with
+        # the current forces are kept, so each step's balance residual is unchanged.
+        A = (sp.diags(es[bal]) @ Jeq[bal][:, cols]).tocsc() * force
+        b = A @ (z[cols] / force)
+        # Pyramids: mu lam_n - sum lam_f >= 0 per point, mu_r u_n - sum u_f >= 0 per robot contact.
+        rows_c = np.concatenate([np.repeat(np.arange(n_pts), k + 1),
+                                 n_pts + np.repeat(np.arange(len(robot)), k + 1)])
+        pt_cols = np.concatenate([np.arange(n_pts)[:, None], n_pts + np.arange(n_pts * k).reshape(n_pts, k)], axis=1)
+        rb_cols = n_pts * (k + 1) + np.arange(robot.size).reshape(-1, k + 1)
+        coef_pt = np.broadcast_to(np.concatenate([[pb.friction], -np.ones(k)]), (n_pts, k + 1))
+        mu_r = pb.robot.friction if L.n_robot else 0.0
+        coef_rb = np.broadcast_to(np.concatenate([[mu_r], -np.ones(k)]), (len(robot), k + 1))
+        cone = sp.csc_matrix((np.concatenate([coef_pt.ravel(), coef_rb.ravel()]),
+                              (rows_c, np.concatenate([pt_cols.ravel(), rb_cols.ravel()]))),
+                             shape=(n_pts + len(robot), n))
+        zlo, zhi = mpcc.bounds()
+        upper = np.where(zhi[cols] >= INF, np.inf, zhi[cols] / force)
+        bounds = np.column_stack([np.maximum(zlo[cols], 0.0) / force, upper])
+        # The objective is the sum of the complementarity products, linear in the forces at
+        # fixed motion: lam_n phi / (W L) for the distance pairs and, with sliding friction,
+        # (sum_k lam_f_k s_slip_k + gamma s_cone) / (W v) with s_cone = mu lam_n - sum lam_f:
+        # friction along the slip costs, friction opposing it saturates the pyramid
+        # (maximal dissipation).
+        gap = np.maximum(z[L.point(L.S_PHI)], 0.0) / mpcc.length_scale
+        g = np.zeros(n)
+        g[:n_pts] = gap
+        if L.sliding:
+            v = mpcc.speed_scale
+            gamma = z[L.point(L.GAMMA)]
+            g[:n_pts] += pb.friction * gamma / v
+            g[n_pts:n_pts * (k + 1)] = ((z[L.point(L.S_SLIP)] - gamma[:, None]) / v).ravel()
+        # Ties (points that touch, robot forces) are broken towards the current forces by a
+        # small l1 cost on the change, x = x0 + p - m with p, m >= 0: without it a vertex of
+        # the LP puts each step's robot force on one contact.
+        x0 = z[cols] / force
+        eye = sp.identity(n, format="csc")
+        A_eq = sp.vstack([sp.hstack([A, sp.csc_matrix((A.shape[0], 2 * n))]), sp.hstack([eye, -eye, eye])]).tocsc()
+        A_ub = sp.hstack([-cone, sp.csc_matrix((cone.shape[0], 2 * n))]).tocsc()
+        cost = np.concatenate([g, np.full(2 * n, SHED_CHANGE)])
+        all_bounds = np.vstack([bounds, np.column_stack([np.zeros(2 * n), np.full(2 * n, np.inf)])])
+        res = linprog(cost, A_ub=A_ub, b_ub=np.zeros(cone.shape[0]), A_eq=A_eq, b_eq=np.concatenate([b, x0]),
+                      bounds=all_bounds, method="highs")
+        if res.status != 0:
+            return None
+        x = np.asarray(res.x)[:n]
+        shed = (x[:n_pts] <= SHED_LOAD) & (gap > 0.0)
+        if not shed.any():
+            return None
+        x[:n_pts][shed] = 0.0
+        x[n_pts:n_pts * (k + 1)].reshape(n_pts, k)[shed] = 0.0
+        out = it.copy()
+        out.values[cols] = force * np.maximum(x, 0.0)
+        mpcc.reset_slacks(ws, out, np.arange(n_pts))
+        mask = np.zeros(L.size, dtype=bool)
+        mask[lam_n[shed]] = True
+        mask[lam_f[shed].ravel()] = True
+        mask[L.point(L.S_CONE)[shed]] = True
+        return out, mask
 
     def _run_stage(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float, tol: float, run: _Run,
                    limit: int | None = None, elastic: bool = True, stall_plain: bool = False):

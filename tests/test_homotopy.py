@@ -10,7 +10,7 @@ import pytest
 
 from stocs_pin.constraints import Complementarity
 from stocs_pin.geometry.sdf import HalfSpace
-from stocs_pin.mpcc import InnerMPCC
+from stocs_pin.mpcc import INF, InnerMPCC
 from stocs_pin.problem import Bounds, RigidObject, RobotContact, TrajectoryProblem
 from stocs_pin.sqp import ScholtesOptions, SQPOptions, SQPSolver, Status, pairs_within
 from stocs_pin.stocs import solve, stocs_options_for
@@ -131,15 +131,76 @@ def test_stages_are_warm_started_down_the_schedule(push, monkeypatch):
         np.testing.assert_array_equal(start, end)
 
 
-def test_polishing_pins_exact_contact(push):
+def test_polishing_moves_the_load_onto_touching_points(push):
     pb, mpcc, res = push
     assert res.message.startswith("polished")
     L, z = mpcc.layout, res.iterate.values
     phi = pb.environment.distance(mpcc.world_points(res.iterate))
     lam_n = z[L.point(L.LAM_N)]
-    loaded = lam_n > 0.01 * MASS * 9.81
-    # Pinned gaps: s_phi = 0 held as a bound, phi = s_phi to the SQP's tolerance x size.
-    assert phi[loaded].max() <= 10 * SQPOptions().tolerance * SIDE * np.sqrt(3)
+    W = MASS * 9.81
+    loaded = lam_n > 0.01 * W
+    # Each loaded corner's product is within its row at eps_min: a gap of at most
+    # (eps_min + tol) W L / lam_n, here below a micrometre.
+    bound = (1e-6 + SQPOptions().tolerance) * W * BODY.size / lam_n[loaded]
+    assert np.all(phi[loaded] <= bound * (1 + 1e-6))
+    assert phi[loaded].max() <= 1e-6
+
+
+def test_load_shedding_keeps_balance_and_cones_and_unloads_the_gaps(monkeypatch):
+    """The LP of the polishing rounds on box_pivot (corners 0-0.8 mm off the floor under a
+    tipping cube): recomputed here, each step's balance residual is unchanged, every force
+    lies in its pyramid, the unloaded points are exactly zero and pinned, and the work
+    across the gaps does not grow."""
+    seen = []
+    polish = SQPSolver._polish
+
+    def capture(self, mpcc, ws, it, eps_min, run):
+        seen.append((mpcc, ws, it.copy()))
+        return polish(self, mpcc, ws, it, eps_min, run)
+
+    monkeypatch.setattr(SQPSolver, "_polish", capture)
+    task = load_builtin("box_pivot")
+    solve(task.problem, task.points, stocs_options_for(task, mesh_refinement=0.0))
+    mpcc, ws, it = seen[0]
+    out, mask = SQPSolver()._shed_loads(mpcc, ws, it)
+    L, pb = mpcc.layout, mpcc.problem
+    W = pb.body.mass * 9.81
+    for a, b in zip(mpcc.balance_residuals(ws, it), mpcc.balance_residuals(ws, out)):
+        np.testing.assert_allclose(b, a, atol=1e-9 * W)
+    z0, z1 = it.values, out.values
+    lam_n, lam_f = z1[L.point(L.LAM_N)], z1[L.point(L.LAM_F)]
+    assert lam_n.min() >= -1e-12 and lam_f.min() >= -1e-12
+    assert np.all(pb.friction * lam_n - lam_f.sum(axis=1) >= -1e-9 * W)
+    u = z1[L.robot()]
+    assert np.all(pb.robot.friction * u[..., 0] - u[..., 1:].sum(axis=-1) >= -1e-9 * W)
+    pinned = mask[L.point(L.LAM_N)]
+    phi = z0[L.point(L.S_PHI)]
+    assert pinned.any() and np.all(lam_n[pinned] == 0.0) and np.all(lam_f[pinned] == 0.0)
+    assert np.all(phi[pinned] > 0.0)
+    assert np.all(mask[L.point(L.S_CONE)] == pinned)
+    # The slack of each pyramid is reset to its definition.
+    np.testing.assert_allclose(z1[L.point(L.S_CONE)], np.maximum(pb.friction * lam_n - lam_f.sum(axis=1), 0.0),
+                               atol=1e-12)
+    assert np.sum(lam_n * phi) <= np.sum(z0[L.point(L.LAM_N)] * phi) + 1e-12
+    # Before, forces of more than 1 % of the weight acted across gaps wider than 0.05 mm.
+    assert np.any((z0[L.point(L.LAM_N)] > 0.01 * W) & (phi > 5e-5))
+
+
+def test_a_pinned_pair_drops_its_complementarity_row(push):
+    """A pair with a member pinned at 0 is exact; its linearised row would forbid the other
+    member to move away from its current value (a force being removed could not let its
+    gap open), so its upper bound is dropped; the other rows keep eps s_ab."""
+    _, mpcc, res = push
+    ws = mpcc.new_workspace()
+    mpcc.refresh_frames(ws, res.iterate)
+    a, _ = mpcc.complementarity_pairs()
+    _, _, _, hi_free = mpcc.evaluate(ws, res.iterate, 1e-6)
+    ws.fixed_zero = np.zeros(mpcc.layout.size, dtype=bool)
+    ws.fixed_zero[a[0]] = True
+    _, _, _, hi = mpcc.evaluate(ws, res.iterate, 1e-6)
+    rows = mpcc.rows.complementarity_rows
+    assert hi[rows[0]] >= INF and hi_free[rows[0]] < INF
+    np.testing.assert_array_equal(hi[rows[1:]], hi_free[rows[1:]])
 
 
 def test_pairs_within_compares_with_the_rows_own_eps(push):
@@ -161,12 +222,12 @@ def test_pairs_within_compares_with_the_rows_own_eps(push):
 def test_a_wrong_polishing_guess_is_rejected_and_the_schedule_goes_on(monkeypatch):
     """Pinning every normal force at zero leaves nothing to carry the weight: the polished
     problem is infeasible, polishing is rejected, and the homotopy still converges."""
-    def no_support(mpcc, it):
+    def no_support(self, mpcc, ws, it):
         mask = np.zeros(mpcc.layout.size, dtype=bool)
         mask[mpcc.layout.point(mpcc.layout.LAM_N)] = True
-        return mask
+        return it, mask
 
-    monkeypatch.setattr(SQPSolver, "_polish_mask", staticmethod(no_support))
+    monkeypatch.setattr(SQPSolver, "_shed_loads", no_support)
     pb = push_problem()
     mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
     res = SQPSolver(SQPOptions()).solve(mpcc, mpcc.initial_iterate())

@@ -14,9 +14,9 @@ MESH_TASKS = ["box_board", "box_wall", "box_corner", "box_shelf", "cylinder_wall
 
 
 #: Mesh tasks on which the default homotopy does not reach true contact (issue 12): the
-#: plan stops at eps 1e-4 and fails the loaded-gap goal. Strict xfail: move a task out once
-#: it passes.
-NOT_YET_IN_CONTACT = {"cylinder_wall", "book_wall_pivot"}
+#: stage at eps 1e-4 stalls, the plan stops at 1e-2 and fails the loaded-gap goal. Strict
+#: xfail: move a task out once it passes.
+NOT_YET_IN_CONTACT = {"book_wall_pivot"}
 
 
 @pytest.fixture(scope="module", params=MESH_TASKS)

@@ -22,11 +22,14 @@ def solved():
     return out
 
 
-#: Built-in tasks on which the default homotopy does not reach true contact (issue 12): the
-#: stage at eps 1e-6 fails, the plan stops at eps 1e-4 ("relaxed") and the check fails on
-#: the loaded-gap goal (forces of 1-34 % of the weight across 0.1-1.2 mm gaps) and on the
-#: residuals of the looser stage. Strict: a task that starts passing must be moved out.
-NOT_YET_IN_CONTACT = {"box_pivot", "ltool_rotate", "sphere_roll", "blob_pivot"}
+#: Built-in tasks on which the default homotopy does not reach true contact (issue 12).
+#: sphere_roll: at the start pose the cloud's lowest point lies 2.5 mm off the vertical
+#: through the centre, and no robot force in its cone balances the weight's moment about it
+#: alone; the three lowest points around the vertical lie 0, 50 and 54 um high, and
+#: levelling them takes a 0.018 rad tilt, more than the start tolerance (0.01 rad). So the
+#: start has no true-contact balance, the stage at eps 1e-4 stalls and the plan stops at
+#: 1e-2 ("relaxed"). Strict: a task that starts passing must be moved out.
+NOT_YET_IN_CONTACT = {"sphere_roll"}
 
 
 @pytest.mark.parametrize("name", [

@@ -16,7 +16,9 @@ What is drawn (world frame, m; meshcat's scene root ``/meshcat``):
 - ``contacts/environment/step_t``: the environment contact points that carry force at
   step t (green) and their forces (green lines from the point along the force the
   environment applies *to the object*, length proportional to magnitude);
-  ``contacts/robot/step_t`` likewise for the robot's patch (red). Each group is visible
+  ``contacts/robot/step_t`` likewise for the robot's patch (red), but drawn as the push
+  arriving at the point (line from ``p - s f`` to ``p``, on the robot's side, outside the
+  object, where a line into a translucent object would hide). Each group is visible
   only during its step.
 - ``object/index_points/step_t`` (optional): every index point of one outer iteration,
   in the object frame, visible during its step (orange).
@@ -345,9 +347,10 @@ class Scene:
         self.object_positions = np.array([oMb.translation for oMb in placements])
 
     def add_contacts(self, group: str, points: Sequence[np.ndarray], forces: Sequence[np.ndarray], color: int,
-                     force_scale: float, style: SceneStyle | None = None) -> None:
+                     force_scale: float, style: SceneStyle | None = None, arriving: bool = False) -> None:
         """Per step t, ``points[t]`` (n_t, 3) world markers and force lines
-        ``p -> p + force_scale f`` (``forces[t]`` (n_t, 3) N, applied to the object),
+        ``p -> p + force_scale f`` (``forces[t]`` (n_t, 3) N, applied to the object), or with
+        ``arriving`` ``p - force_scale f -> p`` (the push drawn on the pusher's side),
         visible during step t only. ``force_scale`` in m/N."""
         import meshcat.geometry as g
 
@@ -362,7 +365,7 @@ class Scene:
             if len(p):
                 node["points"].set_object(g.Points(_colored_points(p, color), g.PointsMaterial(size=style.point_size)))
                 ends = np.empty((2 * len(p), 3))
-                ends[0::2], ends[1::2] = p, p + force_scale * f
+                ends[0::2], ends[1::2] = (p - force_scale * f, p) if arriving else (p, p + force_scale * f)
                 node["forces"].set_object(g.LineSegments(
                     g.PointsGeometry(ends.T.astype(np.float32)), g.LineBasicMaterial(color=color, linewidth=2)))
             self._visible_only_at(path, t)
@@ -621,7 +624,8 @@ def scene_for_result(task, result, *, index_iteration: int | None = None, second
     scale = force_length / max(largest, 1e-12)
     scene.add_contacts("environment", env_points, env_forces, ENV_CONTACT_COLOR, scale, style)
     if result.robot_points.shape[1]:
-        scene.add_contacts("robot", list(result.robot_points), robot_forces, ROBOT_CONTACT_COLOR, scale, style)
+        scene.add_contacts("robot", list(result.robot_points), robot_forces, ROBOT_CONTACT_COLOR, scale, style,
+                           arriving=True)
     if index_iteration is not None:
         k = int(index_iteration)
         if not 1 <= k <= len(result.index_history):
