@@ -112,7 +112,8 @@ class ScholtesOptions:
             the jump to eps_min was infeasible on box_push (ambiguous pairs at 1e-2 cannot
             drop 1e4 times in one linearisation), a wasted QP per solve.
         polish_iterations: polishing rounds (one QP each, :meth:`SQPSolver._polish`).
-            Default 6: the built-in tasks that polish needed 1-4 (box_step, cylinder_wall 4).
+            Default 6: the built-in tasks needed 2-4 (cylinder_wall 4: with 3 it fails; 12
+            changes nothing on the 7 tasks of ``tools/check_constants.py``' shedding set).
     """
 
     eps_initial: float = 1e-2
@@ -176,12 +177,20 @@ PLAIN_RETRY_DEPTH = 1e-3
 TIGHTENING_DECREASE = 0.5
 
 #: A point to which the load-shedding LP (:meth:`SQPSolver._shed_loads`) leaves at most this
-#: fraction of the weight is unloaded and pinned. Chosen on box_pivot; held out: the other
-#: built-in tasks and the paper's (README, issue-12 note).
+#: fraction of the weight is unloaded and pinned. Chosen on box_pivot. Held out
+#: (``tools/check_constants.py`` on box_push, box_step, ltool_rotate, blob_pivot, box_wall,
+#: cylinder_wall, box_corner): 1e-3, 1e-4 and 1e-5 all solve the 7 with the same 59 QPs.
 SHED_LOAD = 1e-4
+
+#: Polishing stops when a round leaves more than this fraction of the previous round's
+#: scaled violation: rounds that succeed cut it 10-1000x (box_push, box_step, box_corner,
+#: cylinder_wall); on plane_mustard and sofa_pillow they crept at ~5 % for all 6 rounds.
+POLISH_DECREASE = 0.5
 
 #: l1 cost (per unit of force / weight) of changing a force in the load-shedding LP, against
 #: gap costs ``phi / L`` of 1e-5 and more: it only breaks ties (touching points, robot forces).
+#: Chosen on box_push (without it each step's robot force sat on one contact). Held out (the
+#: 7 tasks of SHED_LOAD): 1e-8, 1e-7 and 1e-6 solve all 7 with the same 59 QPs.
 SHED_CHANGE = 1e-7
 
 #: Halvings of a step flagged by the caller's ``interrupt`` test before giving up on it.
@@ -597,10 +606,11 @@ class SQPSolver:
         that can carry it with true contact (:meth:`_shed_loads`, else the clearly identified
         pairs of :meth:`_polish_mask`), pins the rest, and takes one SQP step at ``eps_min``
         (elastic if the linearisation is infeasible). The choice is remade every round, as
-        the step closes some gaps and opens others. Returns ``(status, iterate)`` of the last
+        the step closes some gaps and opens others; rounds stop when one does not halve the
+        violation (:data:`POLISH_DECREASE`). Returns ``(status, iterate)`` of the last
         round: CONVERGED means feasible at ``eps_min`` with the round's pins (which are
         complementary: the pinned members are zero)."""
-        status = Status.INFEASIBLE
+        status, previous = Status.INFEASIBLE, np.inf
         for _ in range(self.options.scholtes.polish_iterations):
             shed = self._shed_loads(mpcc, ws, it)
             if shed is not None:
@@ -609,10 +619,15 @@ class SQPSolver:
                 ws.fixed_zero = self._polish_mask(mpcc, it)
             try:
                 status, _, it = self._run_stage(mpcc, ws, it, eps_min, self.options.tolerance, run, limit=1)
+                violation = self._violation(mpcc, ws, it, eps_min)[1] if status is Status.ITERATION_LIMIT else 0.0
             finally:
                 ws.fixed_zero = None
             if status is not Status.ITERATION_LIMIT or run.used >= run.budget:
                 break
+            if violation > POLISH_DECREASE * previous:
+                status = Status.INFEASIBLE  # creeping: a wrong choice of the supporting points
+                break
+            previous = violation
         return status, it
 
     def _shed_loads(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate) -> tuple[Iterate, np.ndarray] | None:

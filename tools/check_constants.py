@@ -43,16 +43,31 @@ def variants():
         ("iterative_refinement = 10 (proxsuite's)", {},
          lambda o: replace(o, sqp=replace(o.sqp, qp=replace(o.sqp.qp, iterative_refinement=10)))),
         ("exchange_penetration = inf (hand-back off)", {}, lambda o: replace(o, exchange_penetration=float("inf"))),
+        # The load-shedding polish (tuned on box_pivot; run with --tasks on the other built-ins).
+        ("SHED_LOAD = 1e-3", {"SHED_LOAD": 1e-3}, lambda o: o),
+        ("SHED_LOAD = 1e-5", {"SHED_LOAD": 1e-5}, lambda o: o),
+        ("SHED_CHANGE = 1e-8", {"SHED_CHANGE": 1e-8}, lambda o: o),
+        ("SHED_CHANGE = 1e-6", {"SHED_CHANGE": 1e-6}, lambda o: o),
+        ("polish_iterations = 3", {},
+         lambda o: replace(o, sqp=replace(o.sqp, scholtes=replace(o.sqp.scholtes, polish_iterations=3)))),
+        ("polish_iterations = 12", {},
+         lambda o: replace(o, sqp=replace(o.sqp, scholtes=replace(o.sqp.scholtes, polish_iterations=12)))),
     ]
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", default=",".join(HELD_OUT), help="comma-separated built-in tasks")
+    parser.add_argument("--variants", default=None,
+                        help="comma-separated prefixes of the variant labels to run (default: all)")
     args = parser.parse_args(argv)
     tasks = {name: load_builtin(name) for name in args.tasks.split(",")}
     print(f"{'variant':44s} {'solved':>7s} {'QPs':>5s} {'time s':>7s}  per task (outer/QPs/s, x = failed)")
-    for label, constants, transform in variants():
+    chosen = variants()
+    if args.variants:
+        prefixes = [p.strip() for p in args.variants.split(",")]
+        chosen = [v for v in chosen if v[0] == "defaults" or any(v[0].startswith(p) for p in prefixes)]
+    for label, constants, transform in chosen:
         saved = {k: getattr(sqp, k) for k in constants}
         for k, v in constants.items():
             setattr(sqp, k, v)
