@@ -182,9 +182,10 @@ TIGHTENING_DECREASE = 0.5
 #: cylinder_wall, box_corner): 1e-3, 1e-4 and 1e-5 all solve the 7 with the same 59 QPs.
 SHED_LOAD = 1e-4
 
-#: Polishing stops when a round leaves more than this fraction of the previous round's
-#: scaled violation: rounds that succeed cut it 10-1000x (box_push, box_step, box_corner,
-#: cylinder_wall); on plane_mustard and sofa_pillow they crept at ~5 % for all 6 rounds.
+#: Polishing stops when two rounds leave more than this fraction of the scaled violation:
+#: rounds that succeed cut it 10-1000x each (box_push, box_step, box_corner, cylinder_wall)
+#: or, after a rise, within two (plate_plate: 1.1e-2, 1.6e-2, 7.1e-4, then converged; a
+#: round-by-round test stopped it there); on plane_mustard they crept at ~5 % per round.
 POLISH_DECREASE = 0.5
 
 #: l1 cost (per unit of force / weight) of changing a force in the load-shedding LP, against
@@ -606,11 +607,11 @@ class SQPSolver:
         that can carry it with true contact (:meth:`_shed_loads`, else the clearly identified
         pairs of :meth:`_polish_mask`), pins the rest, and takes one SQP step at ``eps_min``
         (elastic if the linearisation is infeasible). The choice is remade every round, as
-        the step closes some gaps and opens others; rounds stop when one does not halve the
+        the step closes some gaps and opens others; rounds stop when two do not halve the
         violation (:data:`POLISH_DECREASE`). Returns ``(status, iterate)`` of the last
         round: CONVERGED means feasible at ``eps_min`` with the round's pins (which are
         complementary: the pinned members are zero)."""
-        status, previous = Status.INFEASIBLE, np.inf
+        status, violations = Status.INFEASIBLE, []
         for _ in range(self.options.scholtes.polish_iterations):
             shed = self._shed_loads(mpcc, ws, it)
             if shed is not None:
@@ -624,10 +625,10 @@ class SQPSolver:
                 ws.fixed_zero = None
             if status is not Status.ITERATION_LIMIT or run.used >= run.budget:
                 break
-            if violation > POLISH_DECREASE * previous:
+            violations.append(violation)
+            if len(violations) >= 3 and violation > POLISH_DECREASE * violations[-3]:
                 status = Status.INFEASIBLE  # creeping: a wrong choice of the supporting points
                 break
-            previous = violation
         return status, it
 
     def _shed_loads(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate) -> tuple[Iterate, np.ndarray] | None:
