@@ -39,7 +39,10 @@ Schema (SI units: m, kg, s, N, rad; all paths relative to the task file)
     #                   (mesh -> world: v_w = R (scale v) + position), resolution (grid
     #                   spacing, default 0.005), margin (grid padding, m), bounds (2 x 3
     #                   world box the grid is clipped to). Baked by GridSDF.from_mesh and
-    #                   cached on disk.
+    #                   cached on disk. parts = "single" (default: the mesh is one contact
+    #                   part) | "components" (one part per connected component) | "convex"
+    #                   (one part per near-convex patch, CoACD; threshold = CoACD's
+    #                   concavity threshold in (0, 1], default 0.05): see geometry/parts.py.
 
     [robot]                            # optional (absent: unactuated object)
     points = [[x, y, z], ...]          # object frame, m, 1..n points
@@ -108,6 +111,7 @@ import pinocchio as pin
 
 from .geometry.mass import mass_properties
 from .geometry.mesh import MeshError, TriangleMesh, load_mesh
+from .geometry.parts import PartsMode, PartsOptions, mesh_environment
 from .geometry.pointcloud import load_point_cloud, sample_surface
 from .geometry.sdf import Box, Capsule, HalfSpace, SignedDistanceField, Sphere, Union
 from .oracle import OracleOptions
@@ -457,7 +461,7 @@ _ENV_KEYS = {
     "sphere": {"type", "center", "radius"},
     "capsule": {"type", "p0", "p1", "radius"},
     "mesh": {"type", "mesh", "scale", "position", "quaternion_xyzw", "quaternion_wxyz",
-             "resolution", "margin", "bounds"},
+             "resolution", "margin", "bounds", "parts", "threshold"},
 }  # fmt: skip
 _ROBOT_KEYS = {"points", "normals", "friction", "force_limit"}
 _ARM_KEYS = {"robot", "base", "patch_x", "tool_offset_position", "tool_offset_rpy", "point_contact"}
@@ -589,8 +593,6 @@ def _environment_part(reader: _Reader, kind: str, base: Path, cache_dir) -> Envi
             kind, Capsule(p0, p1, reader.number("radius", positive=True, unit="m"))
         )
     # mesh
-    from .geometry.grid import GridSDF
-
     path = reader.path("mesh", base)
     scale = _scale(reader)
     placement = pin.SE3.Identity()
@@ -605,16 +607,35 @@ def _environment_part(reader: _Reader, kind: str, base: Path, cache_dir) -> Envi
     clip = reader.array("bounds", (2, 3), None)
     if clip is not None and np.any(clip[1] <= clip[0]):
         reader.key_error("bounds", f"must have lower < upper, got {clip.tolist()}")
+    parts_options = _read_parts(reader)
     try:
         mesh = load_mesh(path, scale=scale).transformed(placement)
     except MeshError as exc:
         reader.key_error("mesh", f"cannot be loaded: {exc}")
     try:
-        sdf = GridSDF.from_mesh(mesh, resolution, margin=margin, bounds=clip, cache_dir=cache_dir)
+        # Exact distances are attached to every grid (for the index points).
+        sdf, _ = mesh_environment(mesh, resolution, parts_options, margin=margin, bounds=clip,
+                                  cache_dir=cache_dir)
     except ValueError as exc:
-        reader.key_error("mesh", f"cannot be baked to a grid SDF: {exc}")
-    sdf.attach_mesh(mesh.vertices, mesh.faces)  # exact distances for the index points
+        what = "split into contact parts" if parts_options.mode is not PartsMode.SINGLE \
+            else "baked to a grid SDF"
+        reader.key_error("mesh", f"cannot be {what}: {exc}")
+    # The part keeps the whole mesh: the Coal checks and the viewer use the real geometry.
     return EnvironmentPart(kind, sdf, mesh)
+
+
+def _read_parts(reader: _Reader) -> PartsOptions:
+    """``parts`` ("single" | "components" | "convex") and ``threshold`` (convex only)."""
+    mode = reader.string("parts", "single")
+    allowed = [m.value for m in PartsMode]
+    if mode not in allowed:
+        reader.key_error("parts", f"must be one of {', '.join(map(repr, allowed))}, got {mode!r}")
+    if reader.has("threshold") and mode != PartsMode.CONVEX.value:
+        reader.key_error("threshold", f"applies only to parts = 'convex' (parts is {mode!r})")
+    threshold = reader.number("threshold", PartsOptions.threshold, positive=True)
+    if threshold > 1.0:
+        reader.key_error("threshold", f"must be in (0, 1] (CoACD's relative concavity), got {threshold}")
+    return PartsOptions(PartsMode(mode), threshold)
 
 
 def _read_robot(reader: _Reader) -> RobotContact:

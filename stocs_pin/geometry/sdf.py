@@ -413,6 +413,12 @@ class Union(SignedDistanceField):
         return max(part.lipschitz for part in self.parts)
 
     @property
+    def resolution(self) -> float:
+        """The coarsest grid spacing among the parts, m (0 when none is a grid): the
+        cell size the Coal mesh check's sign test allows for (``verify``)."""
+        return max(float(getattr(part, "resolution", 0.0)) for part in self.parts)
+
+    @property
     def contact_parts(self) -> tuple[SignedDistanceField, ...]:
         """Every part of the union (nested unions flattened): a point near a floor and a
         wall gets a contact with each."""
