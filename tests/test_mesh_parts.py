@@ -115,6 +115,20 @@ def test_convex_patches_of_an_l_shaped_mesh(tmp_path):
     patch_min = np.min([part.distance(q) for part in parts], axis=0)
     assert out.sum() > 100 and np.abs(patch_min[out] - whole[out]).max() < 1e-9
 
+    # Each patch's gradient is the derivative of its distance (central differences),
+    # beyond the 1 mm where the normal blends into the face normal; points outside and
+    # inside, none on a patch's medial set (checked: both one-sided differences agree).
+    for part in parts:
+        phi_q, grad_q = part.evaluate_exact(q)
+        step = 1e-6
+        fd = np.stack([(part.distance(q + step * e) - part.distance(q - step * e)) / (2 * step)
+                       for e in np.eye(3)], axis=1)
+        one_sided = np.stack([(part.distance(q + step * e) - phi_q) / step for e in np.eye(3)], axis=1)
+        smooth = (np.abs(phi_q) > 1.5e-3) & (np.abs(fd - one_sided).max(axis=1) < 1e-4)
+        assert smooth.sum() > 100
+        assert np.abs(grad_q[smooth] - fd[smooth]).max() < 1e-6
+        assert np.isfinite(part.hessian(q[:20])).all()
+
     # The decomposition is read back from its cache (npz, no pickle), same pieces.
     again = convex_decomposition(*_welded(mesh), PartsOptions("convex"), cache_dir=tmp_path)
     assert again.from_cache and len(again.pieces) == len(info.decomposition.pieces)
