@@ -111,6 +111,9 @@ class ScholtesOptions:
         polish_below: largest eps at which polishing is tried. Default 1e-4: from 1e-2
             the jump to eps_min was infeasible on box_push (ambiguous pairs at 1e-2 cannot
             drop 1e4 times in one linearisation), a wasted QP per solve.
+        shed_stages: start each intermediate tightening stage (1e-4) from the load-shed
+            iterate, unloaded points pinned, and from the unshed one only if that fails
+            (:meth:`SQPSolver._stage`). Default True.
         polish_iterations: polishing rounds (one QP each, :meth:`SQPSolver._polish`).
             Default 6: the built-in tasks needed 2-4 (cylinder_wall 4: with 3 it fails; 12
             changes nothing on the 7 tasks of ``tools/check_constants.py``' shedding set).
@@ -123,6 +126,7 @@ class ScholtesOptions:
     polish: bool = True
     polish_below: float = 1e-4
     polish_iterations: int = 6
+    shed_stages: bool = True
 
     def __post_init__(self):
         if not (0 < self.eps_min <= self.eps_initial):
@@ -543,7 +547,8 @@ class SQPSolver:
         for stage, eps in enumerate(schedule):
             final = stage == len(schedule) - 1
             tol = opts.tolerance if final else max(opts.tolerance, opts.scholtes.stage_tolerance)
-            status, message, it = self._run_stage(mpcc, ws, it, eps, tol, run, stall_plain=reached is not None)
+            status, message, it = self._stage(mpcc, ws, it, eps, tol, run, tightening=reached is not None,
+                                              final=final)
             if status is Status.STALLED and not final:
                 # Within 10x the stage tolerance: good enough to warm-start the next stage.
                 status = Status.CONVERGED
@@ -601,6 +606,28 @@ class SQPSolver:
         mask[a[clear & a_smaller]] = True
         mask[b[clear & ~a_smaller]] = True
         return mask
+
+    def _stage(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float, tol: float, run: _Run,
+               tightening: bool, final: bool):
+        """One stage of the schedule. An intermediate tightening stage (warm-started from a
+        converged looser one) is first tried from the load-shed iterate with the unloaded
+        points pinned (:meth:`_shed_loads`): the looser stage's forces across gaps would
+        otherwise have to leave through the linearised products, which keep those gaps shut.
+        If that attempt does not converge, the stage runs from ``it`` as it is. Returns
+        ``(status, message, iterate)`` as :meth:`_run_stage`."""
+        if tightening and not final and self.options.scholtes.shed_stages:
+            shed = self._shed_loads(mpcc, ws, it)
+            if shed is not None:
+                start, ws.fixed_zero = shed
+                try:
+                    out = self._run_stage(mpcc, ws, start, eps, tol, run, stall_plain=True)
+                finally:
+                    ws.fixed_zero = None
+                # Pinned members are zero: a converged pinned stage is a solution of the stage
+                # (a stalled one is good enough to warm-start the next, as in solve()).
+                if out[0] in (Status.CONVERGED, Status.STALLED) or run.used >= run.budget:
+                    return out
+        return self._run_stage(mpcc, ws, it, eps, tol, run, stall_plain=tightening)
 
     def _polish(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps_min: float, run: _Run):
         """Polishing rounds from a converged stage: each round moves the load onto the points

@@ -12,7 +12,7 @@ from stocs_pin.constraints import Complementarity
 from stocs_pin.geometry.sdf import HalfSpace
 from stocs_pin.mpcc import INF, InnerMPCC
 from stocs_pin.problem import Bounds, RigidObject, RobotContact, TrajectoryProblem
-from stocs_pin.sqp import ScholtesOptions, SQPOptions, SQPSolver, Status, pairs_within
+from stocs_pin.sqp import SHED_LOAD, ScholtesOptions, SQPOptions, SQPSolver, Status, pairs_within
 from stocs_pin.stocs import solve, stocs_options_for
 from stocs_pin.tasks import load_builtin
 from stocs_pin.verify import LOADED_GAP_TOLERANCE, Tolerances
@@ -112,7 +112,8 @@ def test_stages_are_warm_started_down_the_schedule(push, monkeypatch):
     assert eps_seen[0] == pytest.approx(1e-2)  # the loose start
     assert all(e2 <= e1 for e1, e2 in zip(eps_seen, eps_seen[1:]))
     assert {-4.0, -6.0} <= set(np.round(np.log10(eps_seen))) <= {-2.0, -4.0, -6.0}
-    # Each stage starts where the previous one ended (polishing off: stages only).
+    # Each stage starts where the previous one ended (polishing and load shedding off:
+    # stages only).
     stages = []
     run_stage = SQPSolver._run_stage
 
@@ -124,11 +125,36 @@ def test_stages_are_warm_started_down_the_schedule(push, monkeypatch):
     monkeypatch.setattr(SQPSolver, "_run_stage", recording)
     pb = push_problem()
     mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
-    out = SQPSolver(SQPOptions(scholtes=ScholtesOptions(polish=False))).solve(mpcc, mpcc.initial_iterate())
+    out = SQPSolver(SQPOptions(scholtes=ScholtesOptions(polish=False, shed_stages=False))).solve(
+        mpcc, mpcc.initial_iterate())
     assert out.status is Status.CONVERGED, out.message
     assert [e for e, _, _ in stages] == pytest.approx([1e-2, 1e-4, 1e-6])
     for (_, _, end), (_, start, _) in zip(stages, stages[1:]):
         np.testing.assert_array_equal(start, end)
+
+
+def test_a_tightening_stage_starts_from_the_shed_loads(monkeypatch):
+    """With ``shed_stages`` the 1e-4 stage starts from the 1e-2 solution with its forces
+    moved by the load-shedding LP and the unloaded points pinned at zero; a converged pinned
+    stage leaves those points unloaded (to round-off)."""
+    stages = []
+    run_stage = SQPSolver._run_stage
+
+    def recording(self, mpcc, ws, it, eps, tol, run, **kw):
+        pinned = None if ws.fixed_zero is None else ws.fixed_zero.copy()
+        out = run_stage(self, mpcc, ws, it, eps, tol, run, **kw)
+        stages.append((eps, it.values.copy(), out[2].values.copy(), pinned, out[0]))
+        return out
+
+    monkeypatch.setattr(SQPSolver, "_run_stage", recording)
+    task = load_builtin("box_pivot")
+    solve(task.problem, task.points, stocs_options_for(task, mesh_refinement=0.0))
+    first, second = stages[0], stages[1]
+    assert first[0] == pytest.approx(1e-2) and second[0] == pytest.approx(1e-4)
+    assert second[3] is not None and second[3].any()  # a pinned attempt
+    assert not np.array_equal(second[1], first[2])  # from the shed forces, not the 1e-2 end
+    if second[4] is Status.CONVERGED:
+        assert np.abs(second[2][second[3]]).max() <= 1e-12 * task.problem.weight
 
 
 def test_polishing_moves_the_load_onto_touching_points(push):
@@ -147,33 +173,34 @@ def test_polishing_moves_the_load_onto_touching_points(push):
 
 
 def test_load_shedding_keeps_balance_and_cones_and_unloads_the_gaps(monkeypatch):
-    """The LP of the polishing rounds on box_pivot (corners 0-0.8 mm off the floor under a
-    tipping cube): recomputed here, each step's balance residual is unchanged, every force
-    lies in its pyramid, the unloaded points are exactly zero and pinned, and the work
-    across the gaps does not grow."""
+    """The load-shedding LP on box_pivot's 1e-2 solution (points up to mm off the floor under
+    a tipping cube carrying force): recomputed here, each step's balance residual is
+    unchanged, every force lies in its pyramid, the unloaded points are exactly zero and
+    pinned, and the sum of the complementarity products does not grow."""
     seen = []
-    polish = SQPSolver._polish
+    shed_loads = SQPSolver._shed_loads
 
-    def capture(self, mpcc, ws, it, eps_min, run):
+    def capture(self, mpcc, ws, it):
         seen.append((mpcc, ws, it.copy()))
-        return polish(self, mpcc, ws, it, eps_min, run)
+        return shed_loads(self, mpcc, ws, it)
 
-    monkeypatch.setattr(SQPSolver, "_polish", capture)
+    monkeypatch.setattr(SQPSolver, "_shed_loads", capture)
     task = load_builtin("box_pivot")
     solve(task.problem, task.points, stocs_options_for(task, mesh_refinement=0.0))
     mpcc, ws, it = seen[0]
-    out, mask = SQPSolver()._shed_loads(mpcc, ws, it)
+    ws.fixed_zero = None
+    out, mask = shed_loads(SQPSolver(), mpcc, ws, it)
     L, pb = mpcc.layout, mpcc.problem
     W = pb.body.mass * 9.81
     for a, b in zip(mpcc.balance_residuals(ws, it), mpcc.balance_residuals(ws, out)):
         np.testing.assert_allclose(b, a, atol=1e-9 * W)
     z0, z1 = it.values, out.values
     lam_n, lam_f = z1[L.point(L.LAM_N)], z1[L.point(L.LAM_F)]
+    pinned = mask[L.point(L.LAM_N)]
     assert lam_n.min() >= -1e-12 and lam_f.min() >= -1e-12
     assert np.all(pb.friction * lam_n - lam_f.sum(axis=1) >= -1e-9 * W)
     u = z1[L.robot()]
     assert np.all(pb.robot.friction * u[..., 0] - u[..., 1:].sum(axis=-1) >= -1e-9 * W)
-    pinned = mask[L.point(L.LAM_N)]
     phi = z0[L.point(L.S_PHI)]
     assert pinned.any() and np.all(lam_n[pinned] == 0.0) and np.all(lam_f[pinned] == 0.0)
     assert np.all(phi[pinned] > 0.0)
@@ -181,7 +208,13 @@ def test_load_shedding_keeps_balance_and_cones_and_unloads_the_gaps(monkeypatch)
     # The slack of each pyramid is reset to its definition.
     np.testing.assert_allclose(z1[L.point(L.S_CONE)], np.maximum(pb.friction * lam_n - lam_f.sum(axis=1), 0.0),
                                atol=1e-12)
-    assert np.sum(lam_n * phi) <= np.sum(z0[L.point(L.LAM_N)] * phi) + 1e-12
+    # The LP's objective, the sum of the complementarity products in their units (the gaps,
+    # slip slacks and gammas fixed by the motion, the pyramid slacks recomputed), does not
+    # grow; zeroing the loads the LP left below SHED_LOAD can add at most ~SHED_LOAD each.
+    a, b = mpcc.complementarity_pairs()
+    unit = Complementarity.pair_scale(mpcc)
+    products = lambda z: float(np.sum(z[a] * z[b] / unit))  # noqa: E731
+    assert products(z1) <= products(z0) + SHED_LOAD * pinned.sum()
     # Before, forces of more than 1 % of the weight acted across gaps wider than 0.05 mm.
     assert np.any((z0[L.point(L.LAM_N)] > 0.01 * W) & (phi > 5e-5))
 
