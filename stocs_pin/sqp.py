@@ -620,7 +620,10 @@ class SQPSolver:
             if shed is not None:
                 start, ws.fixed_zero = shed
                 try:
-                    out = self._run_stage(mpcc, ws, start, eps, tol, run, stall_plain=True)
+                    # Plain QPs only: every pinned stage that converged (on 12 built-in and
+                    # paper tasks) did so without an elastic step, and every one whose first
+                    # linearisation was infeasible failed after 2-8 elastic QPs.
+                    out = self._run_stage(mpcc, ws, start, eps, tol, run, stall_plain=True, elastic=False)
                 finally:
                     ws.fixed_zero = None
                 # Pinned members are zero: a converged pinned stage is a solution of the stage
