@@ -30,7 +30,8 @@ dimensionless, ``s_ab`` the pair's unit: :class:`ScholtesOptions`) and eps is dr
 geometric schedule to ``eps_min``, each stage warm-started from the last, with polishing
 (:meth:`SQPSolver.solve`): which of the points near a contact carry its load is chosen by an
 LP at fixed motion, since the linearised complementarity cannot move load off a point and
-open its gap in one step (:meth:`SQPSolver._shed_loads`). Outcomes other than CONVERGED are labelled as such (``STALLED``
+open its gap in one step (:meth:`SQPSolver._shed_loads`). Outcomes other than CONVERGED
+are labelled as such (``STALLED``
 near a solution, ``RELAXED`` short of ``eps_min``): see :class:`Status`.
 """
 
