@@ -116,8 +116,8 @@ class ScholtesOptions:
             iterate, unloaded points pinned, and from the unshed one only if that fails
             (:meth:`SQPSolver._stage`). Default True.
         polish_iterations: polishing rounds (one QP each, :meth:`SQPSolver._polish`).
-            Default 6: the built-in tasks needed 2-4 (cylinder_wall 4: with 3 it fails; 12
-            changes nothing on the 7 tasks of ``tools/check_constants.py``' shedding set).
+            Default 6: the built-in tasks needed 1-4 (with 3, ltool_rotate fails; 12 changes
+            nothing on the 7 tasks of ``tools/check_constants.py``' shedding set).
     """
 
     eps_initial: float = 1e-2
@@ -184,7 +184,7 @@ TIGHTENING_DECREASE = 0.5
 #: A point to which the load-shedding LP (:meth:`SQPSolver._shed_loads`) leaves at most this
 #: fraction of the weight is unloaded and pinned. Chosen on box_pivot. Held out
 #: (``tools/check_constants.py`` on box_push, box_step, ltool_rotate, blob_pivot, box_wall,
-#: cylinder_wall, box_corner): 1e-3, 1e-4 and 1e-5 all solve the 7 with the same 59 QPs.
+#: cylinder_wall, box_corner): 1e-3, 1e-4 and 1e-5 all solve the 7 with the same 46 QPs.
 SHED_LOAD = 1e-4
 
 #: Polishing stops when two rounds leave more than this fraction of the scaled violation:
@@ -196,7 +196,7 @@ POLISH_DECREASE = 0.5
 #: l1 cost (per unit of force / weight) of changing a force in the load-shedding LP, against
 #: gap costs ``phi / L`` of 1e-5 and more: it only breaks ties (touching points, robot forces).
 #: Chosen on box_push (without it each step's robot force sat on one contact). Held out (the
-#: 7 tasks of SHED_LOAD): 1e-8, 1e-7 and 1e-6 solve all 7 with the same 59 QPs.
+#: 7 tasks of SHED_LOAD): 1e-8, 1e-7 and 1e-6 solve all 7 with the same 46 QPs.
 SHED_CHANGE = 1e-7
 
 #: Halvings of a step flagged by the caller's ``interrupt`` test before giving up on it.
