@@ -8,7 +8,12 @@ box_step, none of which existed when they were tuned. Each variant changes one c
 the table gives, per variant, the successes (converged and verified), the total QPs and
 the total time, so a constant is kept only if its default is at least as good.
 
-Usage: ``python tools/check_constants.py [--tasks a,b,...]``.
+The load-shedding constants (``SHED_LOAD``, ``SHED_CHANGE``, ``polish_iterations``) were
+chosen on box_pivot and box_push; check them on the other built-in tasks with
+``--tasks box_push,box_step,ltool_rotate,blob_pivot,box_wall,cylinder_wall,box_corner
+--variants SHED,polish``.
+
+Usage: ``python tools/check_constants.py [--tasks a,b,...] [--variants prefix,...]``.
 """
 
 from __future__ import annotations
