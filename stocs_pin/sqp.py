@@ -651,13 +651,12 @@ class SQPSolver:
                 ws.fixed_zero = self._polish_mask(mpcc, it)
             try:
                 status, _, it = self._run_stage(mpcc, ws, it, eps_min, self.options.tolerance, run, limit=1)
-                violation = self._violation(mpcc, ws, it, eps_min)[1] if status is Status.ITERATION_LIMIT else 0.0
             finally:
                 ws.fixed_zero = None
             if status is not Status.ITERATION_LIMIT or run.used >= run.budget:
                 break
-            violations.append(violation)
-            if len(violations) >= 3 and violation > POLISH_DECREASE * violations[-3]:
+            violations.append(run.violation)  # of the returned iterate, with the round's pins
+            if len(violations) >= 3 and violations[-1] > POLISH_DECREASE * violations[-3]:
                 status = Status.INFEASIBLE  # creeping: a wrong choice of the supporting points
                 break
         return status, it
@@ -788,6 +787,7 @@ class SQPSolver:
             t0 = time.perf_counter()
             mpcc.refresh_frames(ws, it)
             merit0, viol0 = self._violation(mpcc, ws, it, eps)
+            run.violation = viol0
             timings.assembly += time.perf_counter() - t0
             if not np.isfinite(merit0):
                 return Status.NUMERICAL_FAILURE, "non-finite constraint values", it
@@ -970,3 +970,5 @@ class _Run:
     used: int = 0
     timings: Timings = field(default_factory=Timings)
     history: list = field(default_factory=list)
+    violation: float = np.inf
+    """Largest scaled violation of the last iterate a stage evaluated (the one it returned)."""
