@@ -194,13 +194,19 @@ def test_defaults_relative_paths_and_explicit_inertia(tmp_path):
     assert task.n_points == round(0.015 / 0.01**2)
 
 
-def test_point_cloud_object(tmp_path):
-    # The surface of the 5 cm box (the robot contacts of base_task lie on its -x face).
+def cloud_object_task(tmp_path, com):
+    """``base_task`` with the object given as the surface cloud of the 5 cm box (saved as
+    ``cloud.npy``; the robot contacts of base_task lie on its -x face): (cloud, data)."""
     cloud = sample_surface(load_mesh(OBJECTS / "box.obj"), 0.005, seed=0)
     np.save(tmp_path / "cloud.npy", cloud)
     data = base_task()
-    data["object"] = {"points": "cloud.npy", "mass": 0.1, "com": [0.0, 0.0, 0.01],
+    data["object"] = {"points": "cloud.npy", "mass": 0.1, "com": list(com),
                       "inertia": np.diag([1e-5] * 3).tolist()}  # fmt: skip
+    return cloud, data
+
+
+def test_point_cloud_object(tmp_path):
+    cloud, data = cloud_object_task(tmp_path, [0.0, 0.0, 0.01])
     z = -cloud[:, 2].min()  # just below 0: widen the position bounds
     data["bounds"]["position"] = [[0.0, 0.0, -1.0], [1.0, 1.0, 1.0]]
     data["start"]["position"] = [0.5, 0.5, z]
@@ -212,18 +218,12 @@ def test_point_cloud_object(tmp_path):
 
 
 def test_robot_contacts_of_a_point_cloud_object_are_validated(tmp_path):
-    cloud = sample_surface(load_mesh(OBJECTS / "box.obj"), 0.005, seed=0)
-    np.save(tmp_path / "cloud.npy", cloud)
-    data = base_task()
-    data["object"] = {"points": "cloud.npy", "mass": 0.1, "com": [0.0, 0.0, 0.0],
-                      "inertia": np.diag([1e-5] * 3).tolist()}  # fmt: skip
+    _, data = cloud_object_task(tmp_path, [0.0, 0.0, 0.0])
     load_task(write(tmp_path, data, "cloud.toml"))  # on the -x face, pushing +x: fine
     data["robot"]["points"][1] = [-0.04, 0.01, 0.0]  # 15 mm off the face
     with pytest.raises(TaskError, match=r"cloud\.toml: \[robot\] contact 2 .* from the nearest cloud point"):
         load_task(write(tmp_path, data, "cloud.toml"))
-    data = base_task()
-    data["object"] = {"points": "cloud.npy", "mass": 0.1, "com": [0.0, 0.0, 0.0],
-                      "inertia": np.diag([1e-5] * 3).tolist()}  # fmt: skip
+    _, data = cloud_object_task(tmp_path, [0.0, 0.0, 0.0])
     data["robot"]["normals"][0] = [0.0, 1.0, 0.0]  # along the face
     with pytest.raises(TaskError, match=r"\[robot\] contact 1 .* is tangent to the object's cloud"):
         load_task(write(tmp_path, data, "cloud.toml"))
