@@ -116,6 +116,13 @@ def default_cache_dir() -> Path:
     return Path(env).expanduser() if env else Path.home() / ".cache" / "stocs_pin"
 
 
+def cache_file(prefix: str, key: str, cache_dir=None) -> Path:
+    """The ``.npz`` cache file of content hash ``key`` for ``prefix`` (``grid_sdf``,
+    ``coacd``, ...) in ``cache_dir`` (default :func:`default_cache_dir`)."""
+    folder = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
+    return folder / f"{prefix}_{key[:40]}.npz"
+
+
 @dataclass(frozen=True)
 class GridBakeInfo:
     """How a :class:`GridSDF` was made (all lengths in metres).
@@ -449,8 +456,7 @@ class GridSDF(SignedDistanceField):
         key = _cache_key(vertices, faces, transform_bytes, options, clip)
         cache_path = None
         if use_cache:
-            folder = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
-            cache_path = folder / f"grid_sdf_{key[:40]}.npz"
+            cache_path = cache_file("grid_sdf", key, cache_dir)
             hit = _read_cache(cache_path, key)
             if hit is not None:
                 return hit

@@ -180,7 +180,7 @@ def convex_decomposition(vertices, faces, options: PartsOptions, *, source: str 
     import time
     from importlib.metadata import PackageNotFoundError, version
 
-    from .grid import default_cache_dir
+    from .grid import cache_file
 
     coacd = _coacd()
     try:
@@ -192,8 +192,7 @@ def convex_decomposition(vertices, faces, options: PartsOptions, *, source: str 
     key = _decomposition_key(V, F, options, coacd_version)
     path = None
     if use_cache:
-        folder = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
-        path = folder / f"coacd_{key[:40]}.npz"
+        path = cache_file("coacd", key, cache_dir)
         hit = _read_decomposition(path, key)
         if hit is not None:
             return hit
