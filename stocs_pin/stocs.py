@@ -80,7 +80,7 @@ class StocsOptions:
             applied when the oracle added nothing. Tuned on plane_koala (176 s -> 41 s; without
             it the koala sank 11 cm); held out (``tools/check_constants.py``: the mesh tasks
             and box_step) it does not help: all solve either way, 49 QPs / 15.6 s with it,
-            44 / 13.9 s without (book_wall_pivot 4 outer iterations instead of 2). Kept for
+            44 / 13.9 s without (the former book_wall_pivot 4 outer iterations instead of 2). Kept for
             the deep sinking it prevents; the mesh tasks never sink that deep.
             Default 1e-2.
         loaded_gap_tolerance: widest gap, m, that a contact force above 1 % of the weight

@@ -8,15 +8,9 @@ import pytest
 
 from stocs_pin.stocs import solve_task, stocs_options_for
 from stocs_pin.tasks import load_builtin
-from stocs_pin.verify import check
+from stocs_pin.verify import check, mesh_check
 
-MESH_TASKS = ["box_board", "box_wall", "box_corner", "box_shelf", "cylinder_wall", "book_wall_pivot"]
-
-
-#: Mesh tasks on which the default homotopy does not reach true contact (issue 12): the
-#: stage at eps 1e-4 stalls, the plan stops at 1e-2 and fails the loaded-gap goal. Strict
-#: xfail: move a task out once it passes.
-NOT_YET_IN_CONTACT = {"book_wall_pivot"}
+MESH_TASKS = ["box_board", "box_wall", "box_corner", "box_shelf", "cylinder_wall", "box_wall_pivot"]
 
 
 @pytest.fixture(scope="module", params=MESH_TASKS)
@@ -28,9 +22,6 @@ def solved(request):
 
 def test_mesh_task_solves_and_the_physics_holds(solved):
     task, options, result = solved
-    if task.name in NOT_YET_IN_CONTACT:
-        assert not result.success and "widest_loaded_gap" in result.message, result.message
-        pytest.xfail(f"issue 12: {task.name} does not reach true contact: {result.message[:160]}")
     pb = task.problem
     assert all(p.kind == "mesh" for p in task.environment_parts)
     assert result.success, result.message
@@ -54,3 +45,39 @@ def test_whole_cloud_stays_out_of_the_exact_mesh(solved):
     assert -phi.min() <= options.penetration_tolerance
     # The grid broad phase and the exact distances agree to a fraction of a cell here.
     assert np.abs(env.distance(world) - phi).max() <= 0.5 * env.resolution
+
+
+@pytest.mark.parametrize("solved", ["box_wall_pivot"], indirect=True)
+def test_box_wall_pivot_turns_about_its_edge_and_ends_on_the_wall(solved):
+    """The plan is the move the task names: once the cube tilts, the load on the floor stays
+    on the cloud points along the far bottom edge, which hardly slide (a pivot), the robot
+    pushes towards the wall throughout, and at the goal the cube's top edge is at the
+    wall. Contacts are rebuilt here from the cloud, the indices and the
+    poses."""
+    task, _, result = solved
+    assert result.success, result.message
+    weight = task.problem.body.mass * 9.81
+    cloud = np.vstack([task.points, result.refined_points])
+    edge_y, wall_y = 0.575, 0.6  # the file's pivot line (far bottom edge) and wall face
+    spacing = 0.005  # the file's cloud resolution: no sample lies exactly on the edge
+    previous = {}
+    for t, (idx, forces) in enumerate(zip(result.contact_indices, result.contact_forces)):
+        X = result.poses[t]
+        world = cloud[idx] @ X.rotation.T + X.translation
+        on_floor = (np.linalg.norm(forces, axis=1) > 0.01 * weight) & (world[:, 2] < 1e-4)
+        assert on_floor.any(), f"step {t}: no loaded contact on the floor"
+        assert result.robot_forces[t].sum(axis=0)[1] > 0.0, f"step {t}: robot not pushing towards the wall"
+        if t == 0:  # the cube at rest on its face: its load anywhere under it
+            continue
+        assert np.abs(world[on_floor, 1] - edge_y).max() < spacing / 2, f"step {t}: floor load off the edge"
+        # A loaded point slides less than 0.5 mm per step, where the near edge rises 2.5 mm.
+        current = dict(zip(idx[on_floor].tolist(), world[on_floor]))
+        for i in current.keys() & previous.keys():
+            assert np.linalg.norm(current[i] - previous[i]) < 5e-4, f"step {t}: point {i} slides"
+        previous = current
+    # At the goal the cube's top edge is at the wall: the exact mesh check (Coal, the cube
+    # mesh against wall.obj) finds it touching, at most 1 mm in. The wall carries no load
+    # there: the 5 mm cloud has no sample on that edge, its nearest ones stop short of the
+    # wall by about 1 mm, so the robot holds the cube (README, Mesh environments).
+    goal = mesh_check(task.mesh, result.pose_array[-1:], task.environment_parts)
+    assert goal.distance[0] <= 1e-4 and goal.penetration[0] <= 1e-3

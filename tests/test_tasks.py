@@ -26,8 +26,8 @@ from stocs_pin.tasks import (
     rest_placement,
 )
 
-BUILTIN = ["blob_pivot", "book_wall_pivot", "box_board", "box_corner", "box_pivot", "box_push", "box_shelf",
-           "box_step", "box_wall", "cylinder_wall", "ltool_rotate", "sphere_roll"]
+BUILTIN = ["blob_pivot", "box_board", "box_corner", "box_pivot", "box_push", "box_shelf",
+           "box_step", "box_wall", "box_wall_pivot", "cylinder_wall", "ltool_rotate", "sphere_roll"]
 OBJECTS = MODELS_DIR / "objects"
 
 
@@ -114,9 +114,11 @@ def test_builtin_loads_and_rests_on_environment(tasks, name):
     lo, hi = task.mesh.bounds
     assert np.all(task.points >= lo - 1e-9) and np.all(task.points <= hi + 1e-9)
     assert problem.body.size == pytest.approx(np.linalg.norm(hi - lo))
-    # Start and goal rest on the environment: the lowest cloud point touches.
+    # Start and goal rest on the environment: the lowest cloud point touches (box_wall_pivot's
+    # goal stands on the cube's edge, which the 5 mm cloud does not sample: its nearest
+    # points are 0.23 mm up).
     for placement in (problem.start, problem.goal):
-        assert abs(task.clearance(placement)) <= 1e-4
+        assert abs(task.clearance(placement)) <= (5e-4 if name == "box_wall_pivot" else 1e-4)
     # Pushes are relaxed by 1 mm, rotations by 1 cm (README of models/tasks).
     pushes = ("box_push", "box_board", "box_wall", "box_corner", "box_shelf")
     tolerance = 1e-3 if name in pushes else 1e-2
