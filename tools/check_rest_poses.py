@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Can the object rest at the start and goal poses of the paper's tasks? An LP check.
+"""Can the object rest at the start and goal poses of a task? An LP check.
 
 Independent of the solver: for each pose, rotations on a grid inside the task's rotation
 relaxation are tried; each is moved along world z until the cloud touches the
@@ -7,10 +7,17 @@ environment, and a linear program asks whether friction-pyramid forces at the cl
 points within ``--band`` of the environment, plus the robot contacts' pyramids, can
 cancel the weight (force and torque about the centre of mass). It prints the smallest
 l1 residual of that static balance, in N. A residual > 0 at every rotation means that
-pose cannot be reached at rest: a plan must still be moving there (the quasi-dynamic
-momentum terms allow it), which makes the task much harder.
+pose cannot be reached at rest. At the start that makes the task infeasible: the first
+step of the quasi-dynamic model is static. At the goal a plan must still be moving there
+(the momentum terms allow it), which makes the task much harder.
 
-    python tools/check_rest_poses.py [--tasks plane_koala,shelf_basket] [--band 3e-4] [--grid 5]
+The default band is the true-contact goal of a successful plan (``LOADED_GAP_TOLERANCE``,
+0.05 mm: forces only where the object touches); ``--band 3e-4`` is what the paper's
+relaxation (complementarity 1e-4 with forces ~0.3 N) accepts.
+
+    python tools/check_rest_poses.py [--tasks plane_koala,sphere_roll] [--band 5e-5] [--grid 5]
+
+``--tasks`` takes paper task names and built-in task names (default: every paper task).
 
 Exit code 0; 2 on bad input.
 """
@@ -27,6 +34,8 @@ from scipy.optimize import linprog
 
 from stocs_pin.mpcc import pyramid_edges
 from stocs_pin.paper import DEFAULT_MODELS_DIR, PaperTaskError, load_paper_tasks
+from stocs_pin.tasks import TaskError, builtin_tasks, load_builtin
+from stocs_pin.verify import LOADED_GAP_TOLERANCE
 
 #: Near-contact points used per pose at most (a random subset beyond that keeps the LP small).
 MAX_POINTS = 3000
@@ -70,33 +79,37 @@ def main(argv=None) -> int:
     parser.add_argument("--models", default=str(DEFAULT_MODELS_DIR),
                         help="folder with tasks.json (default: the paper's)")
     parser.add_argument("--tasks", default=None, help="comma-separated task names (default: all)")
-    parser.add_argument("--band", type=float, default=3e-4,
-                        help="largest distance of a contact point, m (default 3e-4: complementarity "
-                             "1e-4 with forces ~0.3 N)")
+    parser.add_argument("--band", type=float, default=LOADED_GAP_TOLERANCE,
+                        help=f"largest distance of a contact point, m (default {LOADED_GAP_TOLERANCE:g}: "
+                             "the true-contact goal; 3e-4 is what the paper's relaxation accepts)")
     parser.add_argument("--grid", type=int, default=5, help="rotations per axis inside the relaxation (default 5)")
     args = parser.parse_args(argv)
     if not args.band > 0 or args.grid < 1:
         print("check_rest_poses: error: --band must be > 0 and --grid >= 1", file=sys.stderr)
         return 2
     names = [n.strip() for n in args.tasks.split(",")] if args.tasks else None
+    builtin = [n for n in names or [] if n in builtin_tasks()]
+    paper = None if names is None else [n for n in names if n not in builtin]
     try:
-        tasks = load_paper_tasks(args.models, names)
-    except (PaperTaskError, ValueError, OSError) as exc:
+        tasks = {n: (pt.task, pt.stand_in) for n, pt in load_paper_tasks(args.models, paper).items()} \
+            if paper is None or paper else {}
+        tasks.update({n: (load_builtin(n), False) for n in builtin})
+    except (PaperTaskError, TaskError, ValueError, OSError) as exc:
         print(f"check_rest_poses: error: {exc}", file=sys.stderr)
         return 2
     print(f"{'task':15s} {'pose':5s} {'weight N':>8s} {'at file rotation':>17s} {'best in relaxation':>19s}  points")
-    for name, pt in tasks.items():
-        pb = pt.problem
+    for name, (task, stand_in) in tasks.items():
+        pb = task.problem
         for label, pose, tol in (("start", pb.start, pb.start_tolerance), ("goal", pb.goal, pb.goal_tolerance)):
-            r0, n0 = rest_residual(pb, pt.points, pose.rotation, pose.translation, args.band)
+            r0, n0 = rest_residual(pb, task.points, pose.rotation, pose.translation, args.band)
             g = np.linspace(-tol, tol, args.grid)
             best, best_n = r0, n0
             for w in itertools.product(g, g, g):  # a few hundred LPs at most
-                r, n = rest_residual(pb, pt.points, pose.rotation @ pin.exp3(np.array(w)), pose.translation, args.band)
+                r, n = rest_residual(pb, task.points, pose.rotation @ pin.exp3(np.array(w)), pose.translation, args.band)
                 if r < best:
                     best, best_n = r, n
-            stand_in = " †" if pt.stand_in else ""
-            print(f"{name + stand_in:15s} {label:5s} {pb.weight:8.3f} {r0:17.2e} {best:19.2e}  {best_n}")
+            mark = " †" if stand_in else ""
+            print(f"{name + mark:15s} {label:5s} {pb.weight:8.3f} {r0:17.2e} {best:19.2e}  {best_n}")
     return 0
 
 
