@@ -52,8 +52,8 @@ def test_box_wall_pivot_turns_about_its_edge_and_ends_on_the_wall(solved):
     """The plan is the move the task names: once the cube tilts, the load on the floor stays
     on the cloud points along the far bottom edge, which hardly slide (a pivot), the robot
     pushes towards the wall throughout, and at the goal the cube's top edge is at the
-    wall. Contacts are rebuilt here from the cloud, the indices and the
-    poses."""
+    wall. Contact points are rebuilt here from the cloud, the indices and the poses (the
+    physics of the plan is checked by the test above)."""
     task, _, result = solved
     assert result.success, result.message
     weight = task.problem.body.mass * 9.81
