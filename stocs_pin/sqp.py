@@ -424,6 +424,7 @@ class SQPSolver:
         self.options = options or SQPOptions()
         self._orders: dict = {}
         self._column_steps = np.zeros(0, dtype=np.int64)  # time step of each variable
+        self._hub_rows = np.zeros(0, dtype=np.int64)  # rows of [C; A] ordered last in their step
 
     # ------------------------------------------------------------------ merit
     def _violation(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float) -> tuple[float, float]:
@@ -451,14 +452,16 @@ class SQPSolver:
         then stay within one step and the few coupling rows. (All rows in one RCM order:
         equality rows first made the active block dense, nnz(L) 1.6M instead of ~20k on
         the box push; the step grouping halves the QP time again on dumped plane_koala and
-        plate_plate QPs, same solutions.) Columns past ``self._column_steps`` (elastic
-        variables, one row each) do not couple rows.
+        plate_plate QPs, same solutions.) Within a step, its balance rows (``_hub_rows``),
+        which hold every force of the step, come after the others: eliminated early, they
+        would join all the step's point rows into one dense block (RCM reaches them first).
+        Columns past ``self._column_steps`` (elastic variables, one row each) do not couple rows.
         """
-        key = (B.shape, B.nnz, hash(B.indptr.tobytes()), hash(B.indices.tobytes()))
+        key = (B.shape, B.nnz, hash(B.indptr.tobytes()), hash(B.indices.tobytes()), len(self._hub_rows))
         if key not in self._orders:
             if len(self._orders) >= 4:  # plain and elastic patterns of the current layout
                 self._orders.clear()
-            self._orders[key] = _step_grouped_order(B, self._column_steps)
+            self._orders[key] = _step_grouped_order(B, self._column_steps, self._hub_rows)
         return self._orders[key]
 
     def _solve_qp(self, H, A, b, C, l, u, last_resort: bool = False):
@@ -778,6 +781,9 @@ class SQPSolver:
         weights[mpcc.motion_mask()] *= opts.motion_weight
         n = mpcc.layout.size
         self._column_steps = np.searchsorted(mpcc.layout.step_base, np.arange(n), side="right") - 1
+        # Rows of [C; A] in _solve_qp: the inequality rows, one bound row per variable, then
+        # the equalities, whose balance rows are the hubs of their steps.
+        self._hub_rows = mpcc.rows.n_in + n + mpcc.rows["balance"].indices
         used_here = 0
         go_elastic = elastic and run.start_elastic and run.used == 0
         merits: list[float] = []  # l1 merit before each QP of this stage
@@ -921,8 +927,9 @@ def _rcm(B: sp.csr_matrix) -> np.ndarray:
     return reverse_cuthill_mckee((pattern @ pattern.T).tocsr(), symmetric_mode=True)
 
 
-def _step_grouped_order(B: sp.csr_matrix, column_steps: np.ndarray) -> np.ndarray:
-    """Rows of each time step (RCM within the step), then the rows spanning several steps.
+def _step_grouped_order(B: sp.csr_matrix, column_steps: np.ndarray, hub_rows: np.ndarray | None = None) -> np.ndarray:
+    """Rows of each time step (RCM within the step, the step's ``hub_rows`` after the
+    others), then the rows spanning several steps.
 
     ``column_steps[j]`` is the step of variable ``j``; later columns are ignored. Without
     step information (an empty array) this is the plain RCM order of all rows.
@@ -938,10 +945,14 @@ def _step_grouped_order(B: sp.csr_matrix, column_steps: np.ndarray) -> np.ndarra
     np.minimum.at(first, rows, steps)
     np.maximum.at(last, rows, steps)
     single = first == last
+    hub = np.zeros(m, dtype=bool)
+    if hub_rows is not None:
+        hub[hub_rows] = True
     parts = []
     for t in np.unique(first[single]):  # a handful of time steps
-        block = np.flatnonzero(single & (first == t))
+        block = np.flatnonzero(single & (first == t) & ~hub)
         parts.append(block[_rcm(B[block])])
+        parts.append(np.flatnonzero(single & (first == t) & hub))
     parts.append(np.flatnonzero(~single))  # coupling rows (and any row without a step)
     return np.concatenate(parts)
 

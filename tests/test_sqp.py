@@ -303,3 +303,53 @@ def test_plain_qp_is_not_retried_while_index_points_are_inside(monkeypatch):
     assert res.log[0].qp_mode == "elastic" and res.log[-1].qp_mode == "plain"
     f_res, m_res, _ = physics_residuals(mpcc, res.iterate)
     assert f_res <= 1e-6 and m_res <= 1e-6
+
+
+def test_row_order_puts_each_steps_balance_rows_last_and_changes_no_solution(monkeypatch):
+    """The QP rows come grouped by time step, each step's balance rows (its hubs: every force
+    of the step is in them) after its other rows. The order only permutes rows: the SQP
+    takes the same QPs to the same solution as with the rows in assembly order."""
+    import stocs_pin.sqp as sqp
+
+    pb = box_problem([0.5, 0.7, 0.0], robot=PUSHER)
+    mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
+    solver = SQPSolver(TIGHT)
+    orders = []
+    grouped = sqp._step_grouped_order
+
+    def recording(B, column_steps, hub_rows=None):
+        order = grouped(B, column_steps, hub_rows)
+        orders.append((B.shape[0], order, column_steps, hub_rows))
+        return order
+
+    monkeypatch.setattr(sqp, "_step_grouped_order", recording)
+    ordered = solver.solve(mpcc, mpcc.initial_iterate())
+    m, order, column_steps, hubs = orders[0]
+    assert np.array_equal(np.sort(order), np.arange(m))
+    L = mpcc.layout
+    n_in = mpcc.rows.n_in + L.size  # [C; A]: inequality rows, bound rows, then equalities
+    assert np.array_equal(hubs, n_in + mpcc.rows["balance"].indices)
+    position = np.empty(m, dtype=np.int64)
+    position[order] = np.arange(m)
+    # Within each step the six balance rows follow every other row of that step (rows of a
+    # step: the bound rows of its variables, e.g. of its force variables).
+    for t in range(L.n_steps):
+        hub_pos = position[n_in + 6 * t + np.arange(6)]
+        own = position[mpcc.rows.n_in + np.flatnonzero(column_steps == t)]
+        assert hub_pos.min() > own.max()
+        if t + 1 < L.n_steps:
+            later = position[mpcc.rows.n_in + np.flatnonzero(column_steps == t + 1)]
+            assert hub_pos.max() < later.min()
+    monkeypatch.setattr(sqp, "_step_grouped_order", lambda B, *_: np.arange(B.shape[0]))
+    plain = SQPSolver(TIGHT).solve(mpcc, mpcc.initial_iterate())
+    assert ordered.status is plain.status is Status.CONVERGED
+    assert ordered.iterations == plain.iterations
+    # The same motion; forces agree to the QP tolerance (the split of a step's load among
+    # the corners is not unique, so compare what the balance sees: each step's total).
+    np.testing.assert_allclose(ordered.iterate.positions, plain.iterate.positions, atol=1e-7)
+    ws_o, ws_p = ordered.workspace, plain.workspace
+    mpcc.refresh_frames(ws_o, ordered.iterate)
+    mpcc.refresh_frames(ws_p, plain.iterate)
+    total = [np.add.reduceat(mpcc.contact_forces(w, r.iterate), np.searchsorted(L.point_step, np.arange(L.n_steps)))
+             for w, r in ((ws_o, ordered), (ws_p, plain))]
+    np.testing.assert_allclose(total[0], total[1], atol=1e-5 * MASS * 9.81)  # to the QP tolerance

@@ -2,9 +2,11 @@
 """Benchmark of the inner SQP on the box-push MPCC (T = 11, 6 index points per step).
 
 Prints SQP iterations, the inner solve time, the share spent inside proxsuite, and the
-per-iteration log. Not a test: figures go into notes and issue reports.
+per-iteration log. Not a test: figures go into notes and issue reports. ``--grid N`` puts
+an N x N grid of index points on the bottom face instead (a flat face on a flat surface,
+where the oracles select many equally close points: ``--grid 7`` is 49 per step).
 
-    python tools/bench_sqp.py [--repeat N] [--verbose]
+    python tools/bench_sqp.py [--repeat N] [--grid N] [--verbose]
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from stocs_pin.sqp import SQPOptions, SQPSolver
 SIDE, MASS = 0.05, 0.1
 
 
-def box_push_problem(n_steps: int = 11) -> tuple[TrajectoryProblem, list[np.ndarray]]:
+def box_push_problem(n_steps: int = 11, grid: int = 0) -> tuple[TrajectoryProblem, list[np.ndarray]]:
     body = RigidObject(MASS, [SIDE / 2] * 3, np.eye(3) * MASS * 2 * SIDE**2 / 12, size=SIDE * np.sqrt(3))
     robot = RobotContact(
         [[0.025, 0, 0.04], [0.02, 0, 0.025], [0.03, 0, 0.025], [0.025, 0, 0.01]], [[0, 1, 0]] * 4, 1.0
@@ -36,21 +38,29 @@ def box_push_problem(n_steps: int = 11) -> tuple[TrajectoryProblem, list[np.ndar
         HalfSpace(), body, robot, start, goal, n_steps=n_steps,
         bounds=Bounds(position=np.array([[0.0] * 3, [1.0] * 3])),
     )
-    # Four bottom corners and the midpoints of the two bottom edges along y.
-    points = np.array(
-        [[0, 0, 0], [SIDE, 0, 0], [0, SIDE, 0], [SIDE, SIDE, 0], [0, SIDE / 2, 0], [SIDE, SIDE / 2, 0]], float
-    )
+    if grid:
+        u = np.linspace(0.0, SIDE, grid)
+        points = np.array([[x, y, 0.0] for x in u for y in u])
+    else:
+        # Four bottom corners and the midpoints of the two bottom edges along y.
+        points = np.array(
+            [[0, 0, 0], [SIDE, 0, 0], [0, SIDE, 0], [SIDE, SIDE, 0], [0, SIDE / 2, 0], [SIDE, SIDE / 2, 0]], float
+        )
     return pb, [points] * n_steps
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=1, help="number of timed solves (default 1)")
+    parser.add_argument("--grid", type=int, default=0, metavar="N",
+                        help="an N x N grid of index points on the bottom face (default: the 6 corner and edge points)")
     parser.add_argument("--verbose", action="store_true", help="print the SQP iteration table")
     args = parser.parse_args(argv)
     if args.verbose:
         logging.basicConfig(level=logging.INFO, format="%(message)s")
-    pb, index_points = box_push_problem()
+    if args.grid == 1 or args.grid < 0:
+        parser.error("--grid must be 0 (off) or >= 2")
+    pb, index_points = box_push_problem(grid=args.grid)
     mpcc = InnerMPCC(pb, index_points)
     print(f"box push: T = {pb.n_steps}, {mpcc.layout.n_points // pb.n_steps} index points per step, "
           f"{mpcc.layout.size} variables")
