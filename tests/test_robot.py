@@ -339,8 +339,16 @@ def _check_plan_independently(plan: ArmPlan, task, result, arm: Arm):
     bMpatch = patch_frame(pb.robot.points, pb.robot.normals, task.arm.patch_x)
     bMtool = bMpatch * task.arm.tool_offset
     lo, hi = model.lowerPositionLimit, model.upperPositionLimit
-    # The environment's parts as Coal shapes, written here from the task (planes and boxes:
-    # the built-in tasks' parts).
+    def mesh_bvh(mesh):
+        bvh = coal.BVHModelOBBRSS()
+        bvh.beginModel(mesh.n_faces, mesh.n_vertices)
+        bvh.addVertices(np.asarray(mesh.vertices))
+        bvh.addTriangles(np.asarray(mesh.faces))
+        bvh.endModel()
+        return bvh
+
+    # The environment's parts as Coal shapes, written here from the task (planes and boxes,
+    # and meshes in the world frame: the built-in tasks' parts).
     env = []
     for part in task.environment_parts:
         if isinstance(part.sdf, HalfSpace):
@@ -348,13 +356,11 @@ def _check_plan_independently(plan: ArmPlan, task, result, arm: Arm):
         elif isinstance(part.sdf, Box):
             shape = coal.Box(*(2 * part.sdf.half_extents))
             env.append((shape, coal.Transform3s(part.sdf.rotation, part.sdf.translation)))
+        elif part.kind == "mesh":
+            env.append((mesh_bvh(part.mesh), coal.Transform3s()))
         else:
             raise AssertionError(f"no independent check for a {part.kind} part")
-    bvh = coal.BVHModelOBBRSS()
-    bvh.beginModel(task.mesh.n_faces, task.mesh.n_vertices)
-    bvh.addVertices(np.asarray(task.mesh.vertices))
-    bvh.addTriangles(np.asarray(task.mesh.faces))
-    bvh.endModel()
+    bvh = mesh_bvh(task.mesh)
     gm = arm.collision_model
     gd = pin.GeometryData(gm)
     patch = {gm.geometryObjects[i].name for i in arm.patch_geometry}
@@ -413,7 +419,7 @@ def test_end_to_end_with_base_search(panda, solved, name):
     _check_plan_independently(fixed, task, result, panda)
 
 
-@pytest.mark.parametrize("name", ["sphere_roll", "box_step", "blob_pivot"])
+@pytest.mark.parametrize("name", ["sphere_roll", "box_step", "blob_pivot", "box_wall_pivot"])
 def test_other_builtin_tasks_map_at_their_file_base(panda, name):
     task = load_builtin(name)
     result = solve(task.problem, task.points, loose_options(task))
