@@ -663,8 +663,8 @@ def test_every_builtin_arm_table_maps_onto_the_panda(panda):
     from stocs_pin.tasks import builtin_tasks
 
     with_arm = [n for n in builtin_tasks() if load_builtin(n).arm is not None]
-    assert {"box_push", "box_pivot", "box_board", "box_shelf"} <= set(with_arm)
-    for name in ("box_board", "box_shelf"):  # the mesh tasks (the others are tested above)
+    assert {"box_push", "box_pivot", "box_board", "box_shelf", "box_wall_pivot"} <= set(with_arm)
+    for name in ("box_board", "box_shelf"):  # mesh tasks (the others, box_wall_pivot too, are tested above)
         task = load_builtin(name)
         result = solve_task(task)
         assert result.success, (name, result.message)
