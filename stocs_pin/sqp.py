@@ -425,6 +425,7 @@ class SQPSolver:
         self._orders: dict = {}
         self._column_steps = np.zeros(0, dtype=np.int64)  # time step of each variable
         self._hub_rows = np.zeros(0, dtype=np.int64)  # rows of [C; A] ordered last in their step
+        self._defined = np.zeros(0, dtype=bool)  # variables each fixed by one equality row
 
     # ------------------------------------------------------------------ merit
     def _violation(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float) -> tuple[float, float]:
@@ -440,7 +441,7 @@ class SQPSolver:
         return float(v.sum()), float(v.max()) if len(v) else 0.0
 
     # ------------------------------------------------------------------ QP
-    def _row_order(self, B: sp.csr_matrix) -> np.ndarray:
+    def _row_order(self, B: sp.csr_matrix, reduced: _ReducedQP | None = None) -> np.ndarray:
         """Fill-reducing order of the constraint rows, cached per sparsity pattern.
 
         proxsuite 0.8 orders its KKT matrix with Eigen's AMD, which moves every node without
@@ -456,32 +457,47 @@ class SQPSolver:
         which hold every force of the step, come after the others: eliminated early, they
         would join all the step's point rows into one dense block (RCM reaches them first).
         Columns past ``self._column_steps`` (elastic variables, one row each) do not couple rows.
+        ``reduced``: ``B`` is the stacked rows of that eliminated QP (the steps and hub rows
+        are mapped to its columns and rows).
         """
         key = (B.shape, B.nnz, hash(B.indptr.tobytes()), hash(B.indices.tobytes()), len(self._hub_rows))
         if key not in self._orders:
             if len(self._orders) >= 4:  # plain and elastic patterns of the current layout
                 self._orders.clear()
-            self._orders[key] = _step_grouped_order(B, self._column_steps, self._hub_rows)
+            steps, hubs = self._column_steps, self._hub_rows
+            if reduced is not None:
+                steps, hubs = reduced.map_steps(steps), reduced.map_rows(hubs)
+            self._orders[key] = _step_grouped_order(B, steps, hubs)
         return self._orders[key]
 
     def _solve_qp(self, H, A, b, C, l, u, last_resort: bool = False):
-        """Solve ``min 1/2 x'Hx s.t. Ax = b, l <= Cx <= u``; returns ``(results, seconds, solved)``.
+        """Solve ``min 1/2 x'Hx s.t. Ax = b, l <= Cx <= u`` (``H`` diagonal); returns
+        ``(result, seconds, solved)`` with ``result.x`` the step and ``result.info``
+        proxsuite's. Duals are not used.
 
-        ``results.x`` is the step; duals are not used. Equalities become ``l = u`` rows.
-        With ``last_resort``, an unsolved QP is re-solved in proxsuite's closest-feasible mode.
+        The variables of ``self._defined`` (the slacks: each is fixed by one equality row,
+        ``s_phi = phi``, ``s_cone = mu lam_n - sum lam_f``, ``s_slip = ...``) are eliminated
+        first (:func:`_eliminate_defined`): the QP proxsuite solves has half the variables
+        per point and none of those equality rows, and the same solution. Equalities become
+        ``l = u`` rows. With ``last_resort``, an unsolved QP is re-solved in proxsuite's
+        closest-feasible mode.
         """
         opts = self.options.qp
         t0 = time.perf_counter()
-        B = sp.vstack([C, A]).tocsr()
-        order = self._row_order(B)
-        B = B[order].tocsc()
-        lo = np.concatenate([l, b])[order]
-        hi = np.concatenate([u, b])[order]
         n = H.shape[0]
-        no_eq = sp.csc_matrix((0, n))
+        defined = np.zeros(n, dtype=bool)
+        defined[:len(self._defined)] = self._defined
+        red = _eliminate_defined(H, A, b, C, l, u, defined)
+        B = sp.vstack([red.C, red.A]).tocsr()
+        order = self._row_order(B, red)
+        B = B[order].tocsc()
+        lo = np.concatenate([red.l, red.b])[order]
+        hi = np.concatenate([red.u, red.b])[order]
+        m = red.H.shape[0]
+        no_eq = sp.csc_matrix((0, m))
         status = None
         for elastic in ((False, True) if last_resort else (False,)):
-            qp = proxsuite.proxqp.sparse.QP(n, 0, B.shape[0])
+            qp = proxsuite.proxqp.sparse.QP(m, 0, B.shape[0])
             qp.settings.eps_abs = opts.eps_abs
             qp.settings.eps_rel = opts.eps_rel
             qp.settings.max_iter = opts.max_iter_elastic if last_resort else opts.max_iter
@@ -491,12 +507,13 @@ class SQPSolver:
             # Closest-feasible ("elastic") mode costs several times more: fallback only.
             qp.settings.primal_infeasibility_solving = elastic
             qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
-            qp.init(H, np.zeros(n), no_eq, np.zeros(0), B, lo, hi)
+            qp.init(red.H, red.g, no_eq, np.zeros(0), B, lo, hi)
             qp.solve()
             status = qp.results.info.status
             if status == proxsuite.proxqp.PROXQP_SOLVED:
                 break
-        return qp.results, time.perf_counter() - t0, status == proxsuite.proxqp.PROXQP_SOLVED
+        result = _QPResult(red.expand(np.asarray(qp.results.x)), qp.results.info)
+        return result, time.perf_counter() - t0, status == proxsuite.proxqp.PROXQP_SOLVED
 
     # ------------------------------------------------------------------ main loop
     def solve(
@@ -784,6 +801,7 @@ class SQPSolver:
         # Rows of [C; A] in _solve_qp: the inequality rows, one bound row per variable, then
         # the equalities, whose balance rows are the hubs of their steps.
         self._hub_rows = mpcc.rows.n_in + n + mpcc.rows["balance"].indices
+        self._defined = mpcc.slack_mask()
         used_here = 0
         go_elastic = elastic and run.start_elastic and run.used == 0
         merits: list[float] = []  # l1 merit before each QP of this stage
@@ -968,6 +986,105 @@ def _elastic(weights, A, C, comp_rows: np.ndarray, penalty: float):
     C_el = sp.hstack([C, sp.csc_matrix((n_in, n_eq)), pick]).tocsc()
     H = sp.diags(np.concatenate([weights, np.full(n_el, penalty)])).tocsc()
     return H, A_el, C_el
+
+
+@dataclass
+class _QPResult:
+    """What the SQP reads of a QP solve: the step ``x`` (all variables) and proxsuite's ``info``."""
+
+    x: np.ndarray
+    info: object
+
+
+@dataclass
+class _ReducedQP:
+    """The QP with the defined variables eliminated (:func:`_eliminate_defined`)."""
+
+    H: sp.csc_matrix
+    g: np.ndarray
+    A: sp.csc_matrix
+    b: np.ndarray
+    C: sp.csc_matrix
+    l: np.ndarray
+    u: np.ndarray
+    kept: np.ndarray  # columns of the full QP kept, in order
+    kept_eq: np.ndarray  # equality rows of the full QP kept, in order
+    defined: np.ndarray  # eliminated columns
+    offset: np.ndarray  # x_defined = offset - G x_kept
+    G: sp.csr_matrix
+
+    def expand(self, x_kept: np.ndarray) -> np.ndarray:
+        """The full step from the reduced one."""
+        x = np.empty(len(self.kept) + len(self.defined))
+        x[self.kept] = x_kept
+        x[self.defined] = self.offset - self.G @ x_kept
+        return x
+
+    def map_steps(self, column_steps: np.ndarray) -> np.ndarray:
+        """``column_steps`` (per full column, a prefix of them) for the kept columns."""
+        own = self.kept[self.kept < len(column_steps)]
+        return column_steps[own]
+
+    def map_rows(self, rows: np.ndarray) -> np.ndarray:
+        """Indices into the full ``[C; A]`` of kept rows, as indices into the reduced one."""
+        n_in = self.C.shape[0]
+        rows = np.asarray(rows, dtype=np.int64)
+        eq = rows >= n_in
+        where = np.searchsorted(self.kept_eq, rows[eq] - n_in)
+        if np.any(where >= len(self.kept_eq)) or np.any(self.kept_eq[np.minimum(where, len(self.kept_eq) - 1)]
+                                                        != rows[eq] - n_in):
+            raise ValueError("a row to map is an eliminated equality row")
+        out = rows.copy()
+        out[eq] = n_in + where
+        return out
+
+
+def _eliminate_defined(H, A, b, C, l, u, defined: np.ndarray) -> _ReducedQP:
+    """Eliminate the ``defined`` variables from ``min 1/2 x'Hx s.t. Ax = b, l <= Cx <= u``.
+
+    Each defined variable ``s_j`` must have its own equality row ``a_j s_j + A_jx x = b_j``
+    (the only equality row it is in, and no other defined variable in it); then ``s = o - G x``
+    with ``G = A_sx / a``, ``o = b_s / a``, and the QP in ``x`` alone is
+    ``min 1/2 x'(H_x + G'H_s G)x - (G'H_s o)'x``, ``A_o x - A_os G x = b_o - A_os o``,
+    ``l - C_s o <= (C_x - C_s G) x <= u - C_s o``: the same solution, exactly. ``H`` must be
+    diagonal. Defined variables without such a row are kept.
+    """
+    n = H.shape[0]
+    A = sp.csr_matrix(A)
+    C = sp.csr_matrix(C)
+    defined = np.asarray(defined, dtype=bool).copy()
+    Acsc = A.tocsc()
+    col_nnz = np.diff(Acsc.indptr)
+    defined &= col_nnz == 1  # in exactly one equality row
+    cols = np.flatnonzero(defined)
+    sub = Acsc[:, cols].tocoo()
+    row_of = np.empty(len(cols), dtype=np.int64)
+    coef = np.empty(len(cols))
+    row_of[sub.col], coef[sub.col] = sub.row, sub.data
+    # A row may define one variable only (else the substitution would couple them).
+    counts = np.bincount(row_of, minlength=A.shape[0])
+    ok = (counts[row_of] == 1) & (coef != 0.0)
+    cols, row_of, coef = cols[ok], row_of[ok], coef[ok]
+    defined = np.zeros(n, dtype=bool)
+    defined[cols] = True
+    kept = np.flatnonzero(~defined)
+    kept_eq = np.setdiff1d(np.arange(A.shape[0]), row_of)
+    G = (sp.diags(1.0 / coef) @ A[row_of][:, kept]).tocsr()
+    offset = b[row_of] / coef
+    w = H.diagonal()
+    Ao = A[kept_eq]
+    A_os = Ao[:, cols]
+    C_s = C[:, cols]
+    Hs = sp.diags(w[cols])
+    H_red = (sp.diags(w[kept]) + G.T @ Hs @ G).tocsc()
+    g_red = -(G.T @ (w[cols] * offset))
+    shift = C_s @ offset
+    return _ReducedQP(
+        H=H_red, g=np.asarray(g_red).ravel(),
+        A=(Ao[:, kept] - A_os @ G).tocsc(), b=b[kept_eq] - A_os @ offset,
+        C=(C[:, kept] - C_s @ G).tocsc(), l=l - shift, u=u - shift,
+        kept=kept, kept_eq=kept_eq, defined=cols, offset=offset, G=G,
+    )
 
 
 @dataclass

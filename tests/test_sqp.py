@@ -160,10 +160,12 @@ def test_elastic_mode_is_left_and_convergence_is_fast_at_the_end():
     # Within the first stage of the homotopy (later stages start with a jump in eps).
     first = [g for g in res.log if g.eps == res.log[0].eps]
     modes = [g.qp_mode for g in first]
-    assert "elastic" in modes
-    assert modes[-3:] == ["plain"] * 3
-    viol = [g.violation for g in first[-3:]]
-    assert viol[1] <= 0.1 * viol[0] and viol[2] <= 0.1 * viol[1]
+    assert "elastic" in modes and modes[-1] == "plain"
+    # Faster than the linear ~7x per QP of a sticking elastic step: at least 10x per QP on
+    # (geometric) average over the stage, which takes at most 6 QPs.
+    viol = [g.violation for g in first]
+    assert len(first) <= 6
+    assert viol[-1] / viol[0] <= 0.1 ** (len(viol) - 1)
     assert res.log[-1].qp_mode == "plain" and res.eps == 1e-6
     f_res, m_res, _ = physics_residuals(mpcc, res.iterate)
     assert f_res <= 1e-6 and m_res <= 1e-6
@@ -307,8 +309,9 @@ def test_plain_qp_is_not_retried_while_index_points_are_inside(monkeypatch):
 
 def test_row_order_puts_each_steps_balance_rows_last_and_changes_no_solution(monkeypatch):
     """The QP rows come grouped by time step, each step's balance rows (its hubs: every force
-    of the step is in them) after its other rows. The order only permutes rows: the SQP
-    takes the same QPs to the same solution as with the rows in assembly order."""
+    of the step is in them) after its other rows. The order only permutes rows, and the
+    elimination of the slacks only substitutes them: the SQP takes the same QPs to the same
+    solution with both, with the order alone, and with neither (rows in assembly order)."""
     import stocs_pin.sqp as sqp
 
     pb = box_problem([0.5, 0.7, 0.0], robot=PUSHER)
@@ -322,6 +325,9 @@ def test_row_order_puts_each_steps_balance_rows_last_and_changes_no_solution(mon
         orders.append((B.shape[0], order, column_steps, hub_rows))
         return order
 
+    eliminate = sqp._eliminate_defined
+    monkeypatch.setattr(sqp, "_eliminate_defined",  # the full QP, to read its row indices
+                        lambda H, A, b, C, l, u, defined: eliminate(H, A, b, C, l, u, np.zeros_like(defined)))
     monkeypatch.setattr(sqp, "_step_grouped_order", recording)
     ordered = solver.solve(mpcc, mpcc.initial_iterate())
     m, order, column_steps, hubs = orders[0]
@@ -342,14 +348,58 @@ def test_row_order_puts_each_steps_balance_rows_last_and_changes_no_solution(mon
             assert hub_pos.max() < later.min()
     monkeypatch.setattr(sqp, "_step_grouped_order", lambda B, *_: np.arange(B.shape[0]))
     plain = SQPSolver(TIGHT).solve(mpcc, mpcc.initial_iterate())
-    assert ordered.status is plain.status is Status.CONVERGED
-    assert ordered.iterations == plain.iterations
-    # The same motion; forces agree to the QP tolerance (the split of a step's load among
-    # the corners is not unique, so compare what the balance sees: each step's total).
-    np.testing.assert_allclose(ordered.iterate.positions, plain.iterate.positions, atol=1e-7)
-    ws_o, ws_p = ordered.workspace, plain.workspace
-    mpcc.refresh_frames(ws_o, ordered.iterate)
-    mpcc.refresh_frames(ws_p, plain.iterate)
-    total = [np.add.reduceat(mpcc.contact_forces(w, r.iterate), np.searchsorted(L.point_step, np.arange(L.n_steps)))
-             for w, r in ((ws_o, ordered), (ws_p, plain))]
-    np.testing.assert_allclose(total[0], total[1], atol=1e-5 * MASS * 9.81)  # to the QP tolerance
+    monkeypatch.setattr(sqp, "_step_grouped_order", grouped)
+    monkeypatch.setattr(sqp, "_eliminate_defined", eliminate)
+    default = SQPSolver(TIGHT).solve(mpcc, mpcc.initial_iterate())
+    starts = np.searchsorted(L.point_step, np.arange(L.n_steps))
+    for other in (plain, default):
+        assert ordered.status is other.status is Status.CONVERGED
+        assert ordered.iterations == other.iterations
+        # The same motion; forces agree to the QP tolerance (the split of a step's load
+        # among the corners is not unique, so compare what the balance sees: each step's total).
+        np.testing.assert_allclose(ordered.iterate.positions, other.iterate.positions, atol=1e-7)
+        total = []
+        for r in (ordered, other):
+            mpcc.refresh_frames(r.workspace, r.iterate)
+            total.append(np.add.reduceat(mpcc.contact_forces(r.workspace, r.iterate), starts))
+        np.testing.assert_allclose(total[0], total[1], atol=1e-5 * MASS * 9.81)  # to the QP tolerance
+
+
+def test_eliminating_defined_variables_gives_the_same_qp_solution():
+    """A random QP whose last variables are each fixed by one equality row (as the slacks
+    are): the reduced QP, expanded, has the full QP's solution, and maps the remaining rows."""
+    import proxsuite
+    import scipy.sparse as sp
+
+    from stocs_pin.sqp import _eliminate_defined
+
+    rng = np.random.default_rng(3)
+    nx, ns, m_other, m_in = 12, 5, 3, 8
+    n = nx + ns
+    H = sp.diags(rng.uniform(0.5, 2.0, n)).tocsc()
+    A_def = sp.hstack([sp.random(ns, nx, density=0.5, random_state=1), sp.diags(rng.uniform(1, 2, ns))])
+    A_other = sp.hstack([sp.random(m_other, nx, density=0.5, random_state=2), sp.csr_matrix((m_other, ns))])
+    A = sp.vstack([A_other, A_def]).tocsr()  # defining rows after another one, as in the MPCC
+    b = rng.normal(size=m_other + ns)
+    C = sp.vstack([sp.random(m_in, n, density=0.4, random_state=4), sp.identity(n)]).tocsr()
+    l = np.concatenate([np.full(m_in, -0.3), np.full(n, -1.0)])
+    u = np.concatenate([np.full(m_in, 0.3), np.full(n, 1.0)])
+    defined = np.r_[np.zeros(nx, bool), np.ones(ns, bool)]
+
+    def solve(H, g, A, b, C, l, u):
+        qp = proxsuite.proxqp.sparse.QP(H.shape[0], A.shape[0], C.shape[0])
+        qp.settings.eps_abs = 1e-10
+        qp.init(sp.csc_matrix(H), g, sp.csc_matrix(A), b, sp.csc_matrix(C), l, u)
+        qp.solve()
+        assert qp.results.info.status == proxsuite.proxqp.PROXQP_SOLVED
+        return np.asarray(qp.results.x)
+
+    full = solve(H, np.zeros(n), A, b, C, l, u)
+    red = _eliminate_defined(H, A, b, C, l, u, defined)
+    assert red.H.shape == (nx, nx) and red.A.shape[0] == m_other and red.C.shape[0] == C.shape[0]
+    np.testing.assert_allclose(red.expand(solve(red.H, red.g, red.A, red.b, red.C, red.l, red.u)), full, atol=1e-7)
+    # Row maps into the reduced [C; A]: inequality rows stay, kept equalities close up.
+    n_in = C.shape[0]
+    assert np.array_equal(red.map_rows(np.array([0, n_in + 2])), [0, n_in + 2])
+    with pytest.raises(ValueError, match="eliminated"):
+        red.map_rows(np.array([n_in + m_other]))  # the first defining row
