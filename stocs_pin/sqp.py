@@ -462,7 +462,7 @@ class SQPSolver:
         """
         key = (B.shape, B.nnz, hash(B.indptr.tobytes()), hash(B.indices.tobytes()), len(self._hub_rows))
         if key not in self._orders:
-            if len(self._orders) >= 4:  # plain and elastic patterns of the current layout
+            if len(self._orders) >= 8:  # plain and elastic, reduced and full, of the current layout
                 self._orders.clear()
             steps, hubs = self._column_steps, self._hub_rows
             if reduced is not None:
@@ -478,16 +478,25 @@ class SQPSolver:
         The variables of ``self._defined`` (the slacks: each is fixed by one equality row,
         ``s_phi = phi``, ``s_cone = mu lam_n - sum lam_f``, ``s_slip = ...``) are eliminated
         first (:func:`_eliminate_defined`): the QP proxsuite solves has half the variables
-        per point and none of those equality rows, and the same solution. Equalities become
-        ``l = u`` rows. With ``last_resort``, an unsolved QP is re-solved in proxsuite's
-        closest-feasible mode.
+        per point and none of those equality rows, and the same solution. Where that QP
+        reaches proxsuite's iteration cap, the full one is solved instead. With
+        ``last_resort``, an unsolved QP is re-solved in proxsuite's closest-feasible mode.
         """
-        opts = self.options.qp
         t0 = time.perf_counter()
         n = H.shape[0]
         defined = np.zeros(n, dtype=bool)
         defined[:len(self._defined)] = self._defined
-        red = _eliminate_defined(H, A, b, C, l, u, defined)
+        x, info = self._proxsuite(_eliminate_defined(H, A, b, C, l, u, defined), last_resort)
+        if info.status == proxsuite.proxqp.PROXQP_MAX_ITER_REACHED and defined.any():
+            # The substitution changes proxsuite's path: on plane_mustard's first polishing
+            # QP the reduced QP stopped at the cap (60 outer iterations) 5e-3 from the
+            # solution that the full QP reached in 141 inner iterations.
+            x, info = self._proxsuite(_eliminate_defined(H, A, b, C, l, u, np.zeros(n, dtype=bool)), last_resort)
+        return _QPResult(x, info), time.perf_counter() - t0, info.status == proxsuite.proxqp.PROXQP_SOLVED
+
+    def _proxsuite(self, red: _ReducedQP, last_resort: bool):
+        """proxsuite on ``red`` (rows ordered by :meth:`_row_order`): ``(full step, info)``."""
+        opts = self.options.qp
         B = sp.vstack([red.C, red.A]).tocsr()
         order = self._row_order(B, red)
         B = B[order].tocsc()
@@ -495,7 +504,6 @@ class SQPSolver:
         hi = np.concatenate([red.u, red.b])[order]
         m = red.H.shape[0]
         no_eq = sp.csc_matrix((0, m))
-        status = None
         for elastic in ((False, True) if last_resort else (False,)):
             qp = proxsuite.proxqp.sparse.QP(m, 0, B.shape[0])
             qp.settings.eps_abs = opts.eps_abs
@@ -509,11 +517,9 @@ class SQPSolver:
             qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
             qp.init(red.H, red.g, no_eq, np.zeros(0), B, lo, hi)
             qp.solve()
-            status = qp.results.info.status
-            if status == proxsuite.proxqp.PROXQP_SOLVED:
+            if qp.results.info.status == proxsuite.proxqp.PROXQP_SOLVED:
                 break
-        result = _QPResult(red.expand(np.asarray(qp.results.x)), qp.results.info)
-        return result, time.perf_counter() - t0, status == proxsuite.proxqp.PROXQP_SOLVED
+        return red.expand(np.asarray(qp.results.x)), qp.results.info
 
     # ------------------------------------------------------------------ main loop
     def solve(
