@@ -7,7 +7,9 @@ current iterate (analytic sparse Jacobians, rows scaled to be dimensionless) and
     \min_d \tfrac12 d^\top W d \quad\text{s.t.}\quad c_{eq} + J_{eq} d = 0,\;
     l \le c_{in} + J_{in} d \le u,\; d_{lo} \le d \le d_{hi}
 
-with ``proxsuite.proxqp.sparse``. The problem is a pure feasibility problem (the paper's
+with ``proxsuite.proxqp.sparse``, after eliminating the slacks, which their defining
+equalities fix (:func:`_eliminate_defined`: the same QP in half the variables per point).
+The problem is a pure feasibility problem (the paper's
 objective is zero), so the positive-definite Hessian model ``W = rho diag(1/s_i^2)`` is a
 proximal term on the variables' typical magnitudes ``s_i``: each QP returns the smallest
 scaled step that satisfies the linearisation, a Gauss-Newton step on feasibility. Steps
