@@ -1090,7 +1090,8 @@ def _eliminate_defined(H, A, b, C, l, u, defined: np.ndarray) -> _ReducedQP:
     return _ReducedQP(
         H=H_red, g=np.asarray(g_red).ravel(),
         A=(Ao[:, kept] - A_os @ G).tocsc(), b=b[kept_eq] - A_os @ offset,
-        C=(C[:, kept] - C_s @ G).tocsc(), l=l - shift, u=u - shift,
+        C=(C[:, kept] - C_s @ G).tocsc(),
+        l=np.where(l <= -INF, -INF, l - shift), u=np.where(u >= INF, INF, u - shift),  # "no bound" stays
         kept=kept, kept_eq=kept_eq, defined=cols, offset=offset, G=G,
     )
 

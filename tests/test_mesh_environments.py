@@ -75,9 +75,13 @@ def test_box_wall_pivot_turns_about_its_edge_and_ends_on_the_wall(solved):
         for i in current.keys() & previous.keys():
             assert np.linalg.norm(current[i] - previous[i]) < 5e-4, f"step {t}: point {i} slides"
         previous = current
-    # At the goal the cube's top edge is at the wall: the exact mesh check (Coal, the cube
-    # mesh against wall.obj) finds it touching, at most 1 mm in. The wall carries no load
-    # there: the 5 mm cloud has no sample on that edge, its nearest ones stop short of the
-    # wall by about 1 mm, so the robot holds the cube (README, Mesh environments).
+    # At the goal the cube's far top edge is at the wall face, at most 1 mm in (the mesh
+    # tolerance) or short of it; wall.obj is one mesh with the floor, so its mesh distance
+    # alone would not tell. The wall carries no load there: the 5 mm cloud has no sample on
+    # that edge, its nearest ones stop short of the wall by about 1 mm, so the robot holds
+    # the cube (README, Mesh environments).
+    X = result.poses[-1]
+    top_edge = np.array([[-0.025, 0.025, 0.025], [0.025, 0.025, 0.025]]) @ X.rotation.T + X.translation
+    assert np.all(np.abs(top_edge[:, 1] - wall_y) <= 1e-3), top_edge
     goal = mesh_check(task.mesh, result.pose_array[-1:], task.environment_parts)
-    assert goal.distance[0] <= 1e-4 and goal.penetration[0] <= 1e-3
+    assert goal.penetration[0] <= 1e-3

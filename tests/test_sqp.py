@@ -166,6 +166,7 @@ def test_elastic_mode_is_left_and_convergence_is_fast_at_the_end():
     viol = [g.violation for g in first]
     assert len(first) <= 6
     assert viol[-1] / viol[0] <= 0.1 ** (len(viol) - 1)
+    assert viol[-1] <= 0.1 * viol[-2]  # and fast at the end
     assert res.log[-1].qp_mode == "plain" and res.eps == 1e-6
     f_res, m_res, _ = physics_residuals(mpcc, res.iterate)
     assert f_res <= 1e-6 and m_res <= 1e-6
@@ -377,13 +378,14 @@ def test_eliminating_defined_variables_gives_the_same_qp_solution():
     nx, ns, m_other, m_in = 12, 5, 3, 8
     n = nx + ns
     H = sp.diags(rng.uniform(0.5, 2.0, n)).tocsc()
-    A_def = sp.hstack([sp.random(ns, nx, density=0.5, random_state=1), sp.diags(rng.uniform(1, 2, ns))])
+    A_def = sp.hstack([sp.random(ns, nx, density=0.5, random_state=1), sp.diags(rng.uniform(1, 2, ns))]).tocsr()
     A_other = sp.hstack([sp.random(m_other, nx, density=0.5, random_state=2), sp.csr_matrix((m_other, ns))])
-    A = sp.vstack([A_other, A_def]).tocsr()  # defining rows after another one, as in the MPCC
-    b = rng.normal(size=m_other + ns)
+    A = sp.vstack([A_def[:2], A_other, A_def[2:]]).tocsr()  # kept rows between defining ones
     C = sp.vstack([sp.random(m_in, n, density=0.4, random_state=4), sp.identity(n)]).tocsr()
-    l = np.concatenate([np.full(m_in, -0.3), np.full(n, -1.0)])
-    u = np.concatenate([np.full(m_in, 0.3), np.full(n, 1.0)])
+    x0 = rng.uniform(-0.5, 0.5, n)  # a feasible point, so the QP is feasible by construction
+    b = A @ x0
+    l = np.concatenate([C[:m_in] @ x0 - 0.05, np.full(n, -1.0)])
+    u = np.concatenate([C[:m_in] @ x0 + 0.05, np.full(n, 1.0)])
     defined = np.r_[np.zeros(nx, bool), np.ones(ns, bool)]
 
     def solve(H, g, A, b, C, l, u):
@@ -398,8 +400,10 @@ def test_eliminating_defined_variables_gives_the_same_qp_solution():
     red = _eliminate_defined(H, A, b, C, l, u, defined)
     assert red.H.shape == (nx, nx) and red.A.shape[0] == m_other and red.C.shape[0] == C.shape[0]
     np.testing.assert_allclose(red.expand(solve(red.H, red.g, red.A, red.b, red.C, red.l, red.u)), full, atol=1e-7)
-    # Row maps into the reduced [C; A]: inequality rows stay, kept equalities close up.
+    # Row maps into the reduced [C; A]: inequality rows stay, kept equalities close up (the
+    # first kept equality is full row 2, after two defining rows); steps follow the columns.
     n_in = C.shape[0]
-    assert np.array_equal(red.map_rows(np.array([0, n_in + 2])), [0, n_in + 2])
+    assert np.array_equal(red.map_rows(np.array([0, n_in + 2, n_in + 4])), [0, n_in, n_in + 2])
     with pytest.raises(ValueError, match="eliminated"):
-        red.map_rows(np.array([n_in + m_other]))  # the first defining row
+        red.map_rows(np.array([n_in + 1]))  # a defining row
+    assert np.array_equal(red.map_steps(np.arange(n) // 4), np.arange(nx) // 4)
