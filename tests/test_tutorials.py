@@ -16,9 +16,9 @@ NOTEBOOKS = sorted(TUTORIALS.glob("*.ipynb"))
 BUDGET = 120.0
 
 
-def test_the_four_tutorials_exist():
+def test_the_five_tutorials_exist():
     assert [p.name for p in NOTEBOOKS] == ["01_first_plan.ipynb", "02_oracles.ipynb", "03_your_own_object.ipynb",
-                                           "04_robot.ipynb"]
+                                           "04_robot.ipynb", "05_mesh_environments.ipynb"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
