@@ -95,7 +95,8 @@ def main(argv=None) -> int:
             if paper is None or paper else {}
         tasks.update({n: (load_builtin(n), False) for n in builtin})
     except (PaperTaskError, TaskError, ValueError, OSError) as exc:
-        print(f"check_rest_poses: error: {exc}", file=sys.stderr)
+        print(f"check_rest_poses: error: {exc} (built-in tasks: {', '.join(sorted(builtin_tasks()))})",
+              file=sys.stderr)
         return 2
     print(f"{'task':15s} {'pose':5s} {'weight N':>8s} {'at file rotation':>17s} {'best in relaxation':>19s}  points")
     for name, (task, stand_in) in tasks.items():
