@@ -1038,12 +1038,10 @@ class _ReducedQP:
         n_in = self.C.shape[0]
         rows = np.asarray(rows, dtype=np.int64)
         eq = rows >= n_in
-        where = np.searchsorted(self.kept_eq, rows[eq] - n_in)
-        if np.any(where >= len(self.kept_eq)) or np.any(self.kept_eq[np.minimum(where, len(self.kept_eq) - 1)]
-                                                        != rows[eq] - n_in):
+        if not np.all(np.isin(rows[eq] - n_in, self.kept_eq)):
             raise ValueError("a row to map is an eliminated equality row")
         out = rows.copy()
-        out[eq] = n_in + where
+        out[eq] = n_in + np.searchsorted(self.kept_eq, rows[eq] - n_in)
         return out
 
 
