@@ -1,16 +1,20 @@
 """End-to-end STOCS on mesh environments (baked grids with exact Coal distances for the
 index points): a flat board, a wall, a corner, a shelf. Every claim is checked by the
 independent verify (which solve_task runs, with the Coal mesh-level check of the object
-mesh against the environment mesh) and by exact point-to-mesh distances of the cloud."""
+mesh against the environment mesh) and by exact point-to-mesh distances of the cloud.
+The tasks on the slope, step, bowl and curve meshes were added after every solver
+constant was set (tools/check_constants.py holds them out)."""
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from stocs_pin.stocs import solve_task, stocs_options_for
 from stocs_pin.tasks import load_builtin
 from stocs_pin.verify import check, mesh_check
 
-MESH_TASKS = ["box_board", "box_wall", "box_corner", "box_shelf", "cylinder_wall", "box_wall_pivot"]
+MESH_TASKS = ["box_board", "box_wall", "box_corner", "box_shelf", "cylinder_wall", "box_wall_pivot",
+              "box_slope", "box_ledge", "box_bowl", "cylinder_curve"]
 
 
 @pytest.fixture(scope="module", params=MESH_TASKS)
@@ -85,3 +89,113 @@ def test_box_wall_pivot_turns_about_its_edge_and_ends_on_the_wall(solved):
     assert np.all(np.abs(top_edge[:, 1] - wall_y) <= 1e-3), top_edge
     goal = mesh_check(task.mesh, result.pose_array[-1:], task.environment_parts)
     assert goal.penetration[0] <= 1e-3
+
+
+def _loaded_contacts(task, result, t, share=0.01):
+    """World positions, object-frame positions and forces of the contacts of step ``t``
+    that carry more than ``share`` of the weight, rebuilt from the cloud and the pose."""
+    cloud = np.vstack([task.points, result.refined_points])
+    idx, forces = result.contact_indices[t], result.contact_forces[t]
+    loaded = np.linalg.norm(forces, axis=1) > share * task.problem.body.mass * 9.81
+    X = result.poses[t]
+    body = cloud[idx[loaded]]
+    return body @ X.rotation.T + X.translation, body, forces[loaded]
+
+
+@pytest.mark.parametrize("solved", ["box_slope"], indirect=True)
+def test_box_slope_slides_flat_up_the_incline(solved):
+    """The cube keeps its face on the 15 deg incline (its orientation is the start's), every
+    load lies on the incline's plane, the cube climbs 0.15 m along it, and the robot pushes
+    up the incline while it moves."""
+    task, _, result = solved
+    assert result.success, result.message
+    angle = np.radians(15.0)
+    up = np.array([np.cos(angle), 0.0, np.sin(angle)])  # along the incline, uphill
+    normal = np.array([-np.sin(angle), 0.0, np.cos(angle)])
+    foot = np.array([0.3, 0.0, 0.0])  # the incline's foot line
+    R0 = task.problem.start.rotation
+    for t in range(len(result.poses)):
+        X = result.poses[t]
+        assert np.linalg.norm(pin.log3(R0.T @ X.rotation)) < 2e-3, f"step {t}: the cube tips"
+        world, _, _ = _loaded_contacts(task, result, t)
+        assert len(world), f"step {t}: nothing holds the cube"
+        assert np.abs((world - foot) @ normal).max() < 1e-4, f"step {t}: a load off the incline's plane"
+        assert np.all((world[:, 0] > 0.3) & (world[:, 0] < 0.7)), f"step {t}: a load off the incline"
+        if t:
+            step = X.translation - result.poses[t - 1].translation
+            assert step @ up > 5e-3, f"step {t}: the cube does not climb"
+            assert result.robot_forces[t].sum(axis=0) @ up > 0.0, f"step {t}: the robot does not push uphill"
+    climbed = (result.poses[-1].translation - result.poses[0].translation) @ up
+    assert abs(climbed - 0.15) < 2e-3
+
+
+@pytest.mark.parametrize("solved", ["box_ledge"], indirect=True)
+def test_box_ledge_overhangs_the_edge_on_the_level_alone(solved):
+    """Every load stays on the raised level (x >= 0.5, z = 0.03), none reaches over the edge
+    into the air, and at the goal the cube overhangs the edge by 2 cm: by the exact mesh
+    distance, its lowest corners beyond the edge are in the air, 2 cm from the riser."""
+    task, _, result = solved
+    assert result.success, result.message
+    edge_x, level_z = 0.5, 0.03
+    for t in range(len(result.poses)):
+        world, _, _ = _loaded_contacts(task, result, t)
+        assert len(world), f"step {t}: nothing holds the cube"
+        assert np.all(world[:, 0] >= edge_x - 1e-4), f"step {t}: a load beyond the edge: {world[:, 0].min()}"
+        assert np.abs(world[:, 2] - level_z).max() < 1e-4, f"step {t}: a load off the level"
+    X = result.poses[-1]
+    corners = np.array([[sx, sy, -0.025] for sx in (-0.025, 0.025) for sy in (-0.025, 0.025)])
+    corners = corners @ X.rotation.T + X.translation
+    overhang = edge_x - corners[:, 0].min()
+    assert abs(overhang - 0.02) < 1.5e-3, overhang
+    outside = corners[corners[:, 0] < edge_x]
+    assert np.allclose(outside[:, 2], level_z, atol=1e-3)
+    phi, _ = task.problem.environment.evaluate_exact(outside)
+    # In the air: as far from the mesh as from the riser (2 cm), the lower floor being 3 cm down.
+    assert np.allclose(phi, edge_x - outside[:, 0], atol=1e-4) and np.all(phi > 0.018), phi
+
+
+@pytest.mark.parametrize("solved", ["box_bowl"], indirect=True)
+def test_box_bowl_tilts_with_the_dish_and_rests_on_its_rim(solved):
+    """The cube's tilt follows the dish's slope under it (z = 0.4 r^2: slope 0.8 (x - 0.5)),
+    and a flat face in a concave dish rests on its rim: every load lies on the bottom
+    face within one cloud spacing of its outline, none near its centre."""
+    task, _, result = solved
+    assert result.success, result.message
+    spacing = 0.005  # the file's cloud resolution
+    for t in range(len(result.poses)):
+        X = result.poses[t]
+        tilt = pin.log3(X.rotation)
+        expected = -np.arctan(0.8 * (X.translation[0] - 0.5))
+        assert abs(tilt[1] - expected) < 1e-2 and abs(tilt[0]) < 1e-2, f"step {t}: tilt {tilt}"
+        _, body, _ = _loaded_contacts(task, result, t)
+        assert len(body), f"step {t}: nothing holds the cube"
+        assert np.allclose(body[:, 2], -0.025, atol=1e-6), f"step {t}: a load off the bottom face"
+        rim = np.abs(body[:, :2]).max(axis=1)
+        assert np.all(rim >= 0.025 - 1.2 * spacing), f"step {t}: a load inside the face: {rim}"
+    moved = result.poses[-1].translation[0] - result.poses[0].translation[0]
+    assert moved > 0.14
+
+
+@pytest.mark.parametrize("solved", ["cylinder_curve"], indirect=True)
+def test_cylinder_curve_rolls_rather_than_slides(solved):
+    """The cylinder rolls out of the trough: its axis stays along y, it turns about y by
+    about 1.46 rad (s / r - atan z'), and each loaded point of a moving step has slid
+    less than 1 mm since the step before, while the axis advances about 4.4 mm per step
+    (a point that slid with the axis would have moved that much)."""
+    task, _, result = solved
+    assert result.success, result.message
+    axis = np.array([0.0, 0.0, 1.0])  # the cylinder's axis, object frame
+    turned = pin.log3(result.poses[0].rotation.T @ result.poses[-1].rotation)
+    assert abs(np.linalg.norm(turned) - 1.46289) < 0.03
+    for t in range(1, len(result.poses)):
+        X, Xp = result.poses[t], result.poses[t - 1]
+        assert abs((X.rotation @ axis)[1]) > 0.999, f"step {t}: the axis leaves y"
+        advance = np.linalg.norm(X.translation - Xp.translation)
+        assert advance > 3e-3, f"step {t}: the cylinder stops"
+        world, body, _ = _loaded_contacts(task, result, t)
+        assert len(world), f"step {t}: nothing holds the cylinder"
+        before = body @ Xp.rotation.T + Xp.translation
+        slid = world - before
+        # Rolling lifts the material point off the contact (r (1 - cos dphi), about
+        # 0.3 mm here); slip is the displacement along the surface, i.e. along x.
+        assert np.abs(slid[:, 0]).max() < 1e-3 < advance, f"step {t}: a loaded point slides {slid[:, 0]}"

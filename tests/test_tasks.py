@@ -26,8 +26,9 @@ from stocs_pin.tasks import (
     rest_placement,
 )
 
-BUILTIN = ["blob_pivot", "box_board", "box_corner", "box_pivot", "box_push", "box_shelf",
-           "box_step", "box_wall", "box_wall_pivot", "cylinder_wall", "ltool_rotate", "sphere_roll"]
+BUILTIN = ["blob_pivot", "box_board", "box_bowl", "box_corner", "box_ledge", "box_pivot", "box_push",
+           "box_shelf", "box_slope", "box_step", "box_wall", "box_wall_pivot", "cylinder_curve",
+           "cylinder_wall", "ltool_rotate", "sphere_roll"]
 OBJECTS = MODELS_DIR / "objects"
 
 
@@ -120,7 +121,7 @@ def test_builtin_loads_and_rests_on_environment(tasks, name):
     for placement in (problem.start, problem.goal):
         assert abs(task.clearance(placement)) <= (5e-4 if name == "box_wall_pivot" else 1e-4)
     # Pushes are relaxed by 1 mm, rotations by 1 cm (README of models/tasks).
-    pushes = ("box_push", "box_board", "box_wall", "box_corner", "box_shelf")
+    pushes = ("box_push", "box_board", "box_wall", "box_corner", "box_shelf", "box_slope", "box_ledge")
     tolerance = 1e-3 if name in pushes else 1e-2
     assert problem.start_tolerance == problem.goal_tolerance == tolerance
 

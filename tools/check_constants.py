@@ -31,7 +31,8 @@ import stocs_pin.sqp as sqp  # noqa: E402
 from stocs_pin.stocs import solve, stocs_options_for  # noqa: E402
 from stocs_pin.tasks import load_builtin  # noqa: E402
 
-HELD_OUT = ("box_board", "box_wall", "box_corner", "box_shelf", "cylinder_wall", "box_wall_pivot", "box_step")
+HELD_OUT = ("box_board", "box_wall", "box_corner", "box_shelf", "cylinder_wall", "box_wall_pivot", "box_step",
+            "box_slope", "box_ledge", "box_bowl", "cylinder_curve")
 
 
 def variants():
