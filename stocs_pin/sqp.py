@@ -85,7 +85,9 @@ class Status(enum.Enum):
     progress or out of budget) after the stage at ``SQPResult.eps > eps_min`` had converged;
     the iterate is that stage's solution. Not a success by itself: the STOCS loop stops
     there (growing the index set does not tighten a relaxation), and the independent check
-    with the tolerances of ``eps_min`` decides."""
+    with the tolerances of ``eps_min`` decides; unless the QP budget stopped the tighter
+    stage (:attr:`SQPResult.out_of_budget`): the loop then resumes at that stage's ``eps``
+    with the next outer iteration's budget."""
 
 
 @dataclass(frozen=True)
@@ -203,6 +205,17 @@ SHED_CHANGE = 1e-7
 
 #: Halvings of a step flagged by the caller's ``interrupt`` test before giving up on it.
 INTERRUPT_HALVINGS = 8
+
+#: The final stage (at eps_min) may run past the QP budget by up to FINISH_EXTRA QPs while
+#: each of its last FINISH_WINDOW QPs cut the scaled violation by FINISH_RATE or more: a
+#: stage converging at that rate reaches the tolerance in a few more QPs, and stopping it
+#: leaves the looser relaxation, which fails the true-contact check. Found on box_ledge
+#: (seed 3: 8 QPs at a rate of 0.21 per QP, stopped at 3.3e-7 by the budget of 20, true
+#: contact in 2 more); checked on the held-out tasks of tools/check_constants.py and Table II
+#: (README: "Finishing a converging stage").
+FINISH_EXTRA = 5
+FINISH_WINDOW = 3
+FINISH_RATE = 0.5
 
 
 @dataclass(frozen=True)
@@ -377,6 +390,9 @@ class SQPResult:
     message: str = ""
     workspace: MPCCWorkspace | None = None
     """The workspace the solve used (frames refreshed at ``iterate``)."""
+    out_of_budget: bool = False
+    """A :attr:`Status.RELAXED` solve whose tighter stage (or polishing) was stopped by the
+    QP budget, not by failing: resuming at ``eps`` with more QPs may still reach eps_min."""
 
     @property
     def converged(self) -> bool:
@@ -572,6 +588,7 @@ class SQPSolver:
             log.info("%4s %9s %10s %10s %9s %6s %8s %7s", "iter", "eps", "merit", "viol", "step",
                      "alpha", "qp_iter", "qp_ms")
         status, message, eps, polished = Status.ITERATION_LIMIT, "", schedule[0], False
+        out_of_budget = False
         reached = None  # (eps, iterate) of the last converged stage
         for stage, eps in enumerate(schedule):
             final = stage == len(schedule) - 1
@@ -585,6 +602,7 @@ class SQPSolver:
                 # Keep the solution of the last converged relaxation rather than a failed
                 # iterate of the tighter one.
                 message = f"converged at eps {reached[0]:.0e}, not at eps {eps:.0e}: {message}"
+                out_of_budget = status is Status.ITERATION_LIMIT
                 status, (eps, it) = Status.RELAXED, reached
                 break
             if status is not Status.CONVERGED:
@@ -609,7 +627,7 @@ class SQPSolver:
         timings.other = max(0.0, time.perf_counter() - t_start - timings.qp - timings.assembly)
         if polished:
             message = "polished: pinned pairs exact, the others within eps_min"
-        return SQPResult(status, it, run.used, eps, res, timings, run.history, message, ws)
+        return SQPResult(status, it, run.used, eps, res, timings, run.history, message, ws, out_of_budget)
 
     @staticmethod
     def _polish_mask(mpcc: InnerMPCC, it: Iterate) -> np.ndarray:
@@ -659,7 +677,18 @@ class SQPSolver:
                 # (a stalled one is good enough to warm-start the next, as in solve()).
                 if out[0] in (Status.CONVERGED, Status.STALLED) or run.used >= run.budget:
                     return out
-        return self._run_stage(mpcc, ws, it, eps, tol, run, stall_plain=tightening)
+        return self._run_stage(mpcc, ws, it, eps, tol, run, stall_plain=tightening, finish=final)
+
+    @staticmethod
+    def _finishing(violations: list[float], run: _Run) -> bool:
+        """Whether an out-of-budget final stage may take one more QP: fewer than
+        FINISH_EXTRA past the budget, and each of its last FINISH_WINDOW QPs (``violations``
+        holds the violation before each QP of the stage and the current one) cut the
+        violation by FINISH_RATE or more."""
+        if run.used >= run.budget + FINISH_EXTRA or len(violations) <= FINISH_WINDOW:
+            return False
+        recent = np.asarray(violations[-FINISH_WINDOW - 1:])
+        return bool(np.all(recent[1:] <= FINISH_RATE * recent[:-1]))
 
     def _polish(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps_min: float, run: _Run):
         """Polishing rounds from a converged stage: each round moves the load onto the points
@@ -785,13 +814,15 @@ class SQPSolver:
         return out, mask
 
     def _run_stage(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float, tol: float, run: _Run,
-                   limit: int | None = None, elastic: bool = True, stall_plain: bool = False):
+                   limit: int | None = None, elastic: bool = True, stall_plain: bool = False,
+                   finish: bool = False):
         """SQP iterations at fixed eps until the scaled violation is <= tol.
 
         With ``stall_plain`` (a tightening stage, warm-started from a converged looser one)
         the stall test also stops runs of plain QPs: a relaxation the SQP cannot reach in a
         few QPs it does not reach in many (:data:`TIGHTENING_DECREASE`), and the caller keeps
-        the looser solution.
+        the looser solution. With ``finish`` (the final stage) a stage that is converging
+        when the budget runs out may finish (:data:`FINISH_EXTRA`).
 
         Returns ``(status, message, iterate)``; ``run`` accumulates counts and timings.
         """
@@ -813,6 +844,7 @@ class SQPSolver:
         used_here = 0
         go_elastic = elastic and run.start_elastic and run.used == 0
         merits: list[float] = []  # l1 merit before each QP of this stage
+        violations: list[float] = []  # largest scaled violation before each QP of this stage
         elastic_run = 0  # consecutive elastic QPs
         retry_wait, retry_backoff = 0, 1  # elastic QPs to wait before the next plain attempt
         while True:
@@ -825,7 +857,9 @@ class SQPSolver:
                 return Status.NUMERICAL_FAILURE, "non-finite constraint values", it
             if viol0 <= tol:
                 return Status.CONVERGED, "", it
-            if run.used >= run.budget or (limit is not None and used_here >= limit):
+            violations.append(viol0)
+            out_of_budget = run.used >= run.budget and not (finish and self._finishing(violations, run))
+            if out_of_budget or (limit is not None and used_here >= limit):
                 return Status.ITERATION_LIMIT, f"QP budget of {run.budget} used", it
             merits.append(merit0)
             w = opts.stall_window

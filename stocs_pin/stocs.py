@@ -430,8 +430,12 @@ def solve(
         # is infeasible, and proving it costs proxsuite its iteration cap.
         start_elastic = bool(grew and k > 1 and mpcc.index_penetration(it) > 0.0)
         interrupt = _with_deadline(interrupt, t_start, opts.time_limit)
+        # A relaxed solve that the budget stopped resumes at its relaxation, unless the oracle
+        # changed the problem (then the homotopy starts again).
+        resume = not grew and sqp_res is not None and sqp_res.status is Status.RELAXED and sqp_res.out_of_budget
         sqp_res = solver.solve(mpcc, it, workspace=ws, max_iterations=budget, interrupt=interrupt,
-                               shorten_interrupted=shorten_sinking, start_elastic=start_elastic)
+                               shorten_interrupted=shorten_sinking, start_elastic=start_elastic,
+                               eps_start=sqp_res.eps if resume else None)
         if sqp_res.status is Status.NUMERICAL_FAILURE:
             status, message = sqp_res.status, f"inner solve failed: {sqp_res.message}"
             break
@@ -450,7 +454,7 @@ def solve(
             e = logs[-1]
             log.info("%5d %8.2f %5d %10.2e %10.2e %10.2e %7.2fs", k, e.index_points, e.sqp_iterations,
                      e.penetration, e.complementarity, e.balance, e.time)
-        ended = sqp_res.ended_near_solution or sqp_res.status is Status.RELAXED
+        ended = sqp_res.ended_near_solution or (sqp_res.status is Status.RELAXED and not sqp_res.out_of_budget)
         if ended and penetration <= opts.penetration_tolerance:
             added = refine.deepest(it) if refine is not None else {}
             if not added:

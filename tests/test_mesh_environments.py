@@ -199,3 +199,21 @@ def test_cylinder_curve_rolls_rather_than_slides(solved):
         # Rolling lifts the material point off the contact (r (1 - cos dphi), about
         # 0.3 mm here); slip is the displacement along the surface, i.e. along x.
         assert np.abs(slid[:, 0]).max() < 1e-3 < advance, f"step {t}: a loaded point slides {slid[:, 0]}"
+
+
+def test_a_final_stage_converging_when_the_budget_ends_may_finish(monkeypatch):
+    """box_ledge with cloud seed 3: the first outer iteration's budget of 20 QPs ends while
+    the stage at eps_min converges at about 0.2 per QP (3.3e-7 after 8 QPs). Stopping there
+    leaves the 1e-4 relaxation, which fails the true-contact check; finishing the stage
+    (sqp.FINISH_EXTRA) gives true contact 2 QPs later."""
+    import stocs_pin.sqp as sqp
+
+    task = load_builtin("box_ledge", seed=3)
+    options = stocs_options_for(task)
+    result = solve_task(task, options)
+    assert result.success, result.message
+    first = result.iterations[0]
+    assert options.inner_iterations < first.sqp_iterations <= options.inner_iterations + sqp.FINISH_EXTRA
+    monkeypatch.setattr(sqp, "FINISH_EXTRA", 0)
+    cut = solve_task(task, options)
+    assert not cut.success and cut.status == "check_failed" and cut.message.startswith("relaxed"), cut.message

@@ -1,12 +1,14 @@
 """End-to-end STOCS on built-in tasks, every claim checked by stocs_pin.verify."""
 
+from dataclasses import replace
+
 import numpy as np
 import pinocchio as pin
 import pytest
 
 from stocs_pin.oracle import OracleKind
 from stocs_pin.problem import TrajectoryProblem
-from stocs_pin.stocs import StocsResult, solve, stocs_options_for
+from stocs_pin.stocs import StocsResult, solve, solve_task, stocs_options_for
 from stocs_pin.tasks import load_builtin
 from stocs_pin.verify import CHECK_FAILED, check, check_task
 
@@ -243,3 +245,18 @@ def test_mesh_refinement_catches_what_a_sparse_cloud_misses():
                     environment_parts=task.environment_parts)
     assert physics.passes(), physics.failures()
     assert physics.mesh.max_penetration <= 1e-3
+
+
+def test_a_relaxed_solve_stopped_by_the_budget_resumes_at_its_relaxation():
+    """With 2 QPs for the first inner solve, box_slope ends it at eps 1e-2 (SQPResult
+    out_of_budget): that is not the end of the loop, as a relaxed solve whose tighter stage
+    failed is. The next outer iteration (the oracle added no point) resumes at the
+    relaxation reached instead of starting the homotopy again, and ends in true contact."""
+    task = load_builtin("box_slope")
+    options = replace(stocs_options_for(task), inner_iterations=2, inner_iterations_growth=1)
+    result = solve_task(task, options)
+    assert result.success, result.message
+    first, second = result.iterations[:2]
+    assert first.sqp_status == "relaxed" and first.sqp_iterations == 2
+    assert second.index_points == first.index_points
+    assert second.qps[0].eps < options.sqp.scholtes.eps_initial
