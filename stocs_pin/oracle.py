@@ -163,6 +163,7 @@ def select(
     rotations: np.ndarray,
     positions: np.ndarray,
     index_sets: list[np.ndarray],
+    deep: float | None = None,
 ) -> list[np.ndarray]:
     """One oracle call: ``index_sets`` (per step, cloud indices) grown by the oracle.
 
@@ -171,6 +172,9 @@ def select(
         closest: closest-point query of the object's cloud against the environment.
         rotations, positions: the current poses, (T, 3, 3) and (T, 3).
         index_sets: the previous index sets Y^{k-1}_t.
+        deep: a step's closest point at its own pose that penetrates deeper than this (m)
+            is added even within ``uniqueness`` of an index point, which evidently does
+            not keep it out. None (the paper's rule): never.
     """
     T = len(positions)
     cloud = closest.cloud
@@ -194,6 +198,8 @@ def select(
     dist, index = closest(R_all.reshape(-1, 3, 3), x_all.reshape(-1, 3))
     dist, index = dist.reshape(T, n_per), index.reshape(T, n_per)
     candidates = [index[t][dist[t] < options.d_max] for t in range(T)]
+    # Column 0 is each step's own pose (the disturbed poses follow).
+    forced = [index[t, :1][dist[t, :1] < -deep] if deep is not None else index[t, :0] for t in range(T)]
     if options.kind is OracleKind.MVO:
         shared = np.concatenate(candidates) if candidates else np.zeros(0, np.int64)
         candidates = [shared] * T
@@ -202,22 +208,26 @@ def select(
         candidates = [
             np.concatenate(candidates[max(0, t - n_t) : min(T, t + n_t + 1)]) for t in range(T)
         ]
-    return [_append_unique(cloud, index_sets[t], candidates[t], options.uniqueness) for t in range(T)]
+    return [_append_unique(cloud, index_sets[t], candidates[t], options.uniqueness, forced[t])
+            for t in range(T)]
 
 
-def _append_unique(cloud: np.ndarray, old: np.ndarray, new: np.ndarray, eps: float) -> np.ndarray:
+def _append_unique(cloud: np.ndarray, old: np.ndarray, new: np.ndarray, eps: float,
+                   forced: np.ndarray | None = None) -> np.ndarray:
     """``old`` followed by the points of ``new`` farther than ``eps`` from every kept point
-    (first occurrence wins; eps < 0 keeps all distinct indices)."""
+    (first occurrence wins; eps < 0 keeps all distinct indices); points of ``forced`` (a
+    subset of ``new``) are kept regardless of ``eps``."""
     old = np.asarray(old, dtype=np.int64)
     new = np.unique(np.asarray(new, dtype=np.int64))
     new = new[~np.isin(new, old)]
     if eps < 0 or len(new) == 0:
         return np.concatenate([old, new])
+    forced = np.zeros(0, dtype=np.int64) if forced is None else np.asarray(forced, dtype=np.int64)
     kept = list(old)
     kept_pts = cloud[old] if len(old) else np.zeros((0, 3))
     for i in new:  # a handful of candidates per step: not a hot loop over the cloud
         p = cloud[i]
-        if len(kept_pts) and np.min(np.linalg.norm(kept_pts - p, axis=1)) <= eps:
+        if len(kept_pts) and np.min(np.linalg.norm(kept_pts - p, axis=1)) <= eps and i not in forced:
             continue
         kept.append(i)
         kept_pts = np.vstack([kept_pts, p])

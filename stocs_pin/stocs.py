@@ -103,6 +103,12 @@ class StocsOptions:
             whose deepest sample penetrates deeper than ``penetration_tolerance`` (exact
             distance) gets that sample as a new index point, appended to the cloud
             (``StocsResult.refined_points``), and the loop goes on. 0 disables. Default 1e-3.
+        deep_candidates: the closest point of a step that penetrates deeper than
+            ``penetration_tolerance`` joins the step's index set even within
+            ``oracle.uniqueness`` of an index point: that point evidently does not keep it
+            out (sofa_pillow, with the paper's 5 mm uniqueness: a point 1.14 mm inside the
+            armrest, 4.7 mm from the index point that carries the load; without the rule the
+            loop stopped there, "stalled"). False is the paper's rule. Default True.
         time_limit: wall-clock budget of the loop, s, or None (no limit, the default). It
             is checked after every accepted SQP step (through the SQP ``interrupt`` hook)
             and after every outer iteration; a solve that reaches it stops with status
@@ -121,6 +127,7 @@ class StocsOptions:
     loaded_gap_tolerance: float = LOADED_GAP_TOLERANCE
     second_contact_reach: float = 2e-3
     mesh_refinement: float = 1e-3
+    deep_candidates: bool = True
     time_limit: float | None = None
     verbose: bool = False
 
@@ -408,7 +415,8 @@ def solve(
                  "balance", "time")
     for k in range(1, opts.max_outer_iterations + 1):
         t_iter = time.perf_counter()
-        new_sets = select(opts.oracle, closest, it.rotations, it.positions, index_sets)
+        new_sets = select(opts.oracle, closest, it.rotations, it.positions, index_sets,
+                          deep=opts.penetration_tolerance if opts.deep_candidates else None)
         if opts.support_points and sqp_res is not None and _ended_infeasible(sqp_res):
             new_sets = _add_support_points(opts, problem, mpcc, ws, it, closest, new_sets)
         new_contacts = _contacts(problem, cloud, new_sets, contact_sets, it, opts.second_contact_reach)
