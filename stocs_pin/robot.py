@@ -859,11 +859,16 @@ class CollisionScene:
         n_arm = gm.ngeoms
         self.env_world: list[pin.SE3] = []
         self.env_ids: list[int] = []
+        # Mesh parts' signed distances: Coal's BVH-BVH collision reports contacts without a
+        # penetration depth, so the base link's depth in a mesh is read from the part's SDF.
+        self.env_sdf = {}
         for k, part in enumerate(environment_parts):
             shape, oMpart = _coal_shape(part)
             obj = pin.GeometryObject(f"environment_{k}_{part.kind}", 0, 0, oMpart, shape)
             self.env_ids.append(gm.addGeometryObject(obj))
             self.env_world.append(oMpart)
+            if part.mesh is not None:
+                self.env_sdf[self.env_ids[-1]] = part.sdf
         self.object_id = None
         if object_mesh is not None:
             obj = pin.GeometryObject(
@@ -929,6 +934,11 @@ class CollisionScene:
                     depth,
                     max(cres.getContact(c).penetration_depth for c in range(cres.numContacts())),
                 )
+            if hit and e in self.env_sdf and hasattr(go_i.geometry, "vertices"):
+                # The deepest vertex of the base link in the mesh part (world frame).
+                oMg = self.base * self.geom_data.oMg[i]
+                world = np.asarray(go_i.geometry.vertices()) @ oMg.rotation.T + oMg.translation
+                depth = max(depth, float(-np.min(self.env_sdf[e].distance(world))))
             if depth > worst:
                 worst, where = depth, go_e.name
         return worst, where

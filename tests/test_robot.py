@@ -332,6 +332,43 @@ def test_patch_frame_and_targets(panda):
 
 
 # =========================================================================== end to end
+def _depth_inside(part, points: np.ndarray) -> float:
+    """Deepest penetration (m, >= 0) of ``points`` (world) into an environment part, written
+    here independently of the library's signed distances."""
+    if isinstance(part.sdf, HalfSpace):
+        return float(max(0.0, np.max(part.sdf.offset - points @ part.sdf.normal)))  # solid: n.p <= offset
+    if isinstance(part.sdf, Box):
+        local = (points - part.sdf.translation) @ part.sdf.rotation
+        inside = np.min(part.sdf.half_extents - np.abs(local), axis=1)
+        return float(max(0.0, inside.max()))
+    assert part.kind == "mesh", part.kind
+    v, f = np.asarray(part.mesh.vertices), np.asarray(part.mesh.faces)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    # Parity of the crossings of an upward ray from each point with the triangles.
+    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    ok = np.abs(det) > 1e-15  # vertical faces never cross a vertical ray
+    a, b, c, det = a[ok], b[ok], c[ok], det[ok]
+    px, py = points[:, None, 0] - a[None, :, 0], points[:, None, 1] - a[None, :, 1]
+    u = (px * (c[:, 1] - a[:, 1]) - py * (c[:, 0] - a[:, 0])) / det
+    w = (py * (b[:, 0] - a[:, 0]) - px * (b[:, 1] - a[:, 1])) / det
+    z = a[:, 2] + u * (b[:, 2] - a[:, 2]) + w * (c[:, 2] - a[:, 2])
+    crossing = (u >= 0) & (w >= 0) & (u + w <= 1) & (z > points[:, None, 2])
+    inside = crossing.sum(axis=1) % 2 == 1
+    if not inside.any():
+        return 0.0
+    bvh = coal.BVHModelOBBRSS()
+    bvh.beginModel(len(part.mesh.faces), len(v))
+    bvh.addVertices(v)
+    bvh.addTriangles(np.asarray(part.mesh.faces))
+    bvh.endModel()
+    depth = 0.0
+    for p in points[inside]:  # a few vertices of one link
+        req, res = coal.DistanceRequest(), coal.DistanceResult()
+        depth = max(depth, coal.distance(coal.Sphere(0.0), coal.Transform3s(np.eye(3), p), bvh,
+                                         coal.Transform3s(), req, res))
+    return float(depth)
+
+
 def _check_plan_independently(plan: ArmPlan, task, result, arm: Arm):
     """Recompute the report's claims: FK vs targets, limits, velocities, torques, collisions."""
     model, data = arm.model, arm.model.createData()
@@ -364,6 +401,16 @@ def _check_plan_independently(plan: ArmPlan, task, result, arm: Arm):
     gm = arm.collision_model
     gd = pin.GeometryData(gm)
     patch = {gm.geometryObjects[i].name for i in arm.patch_geometry}
+    # The base link may rest on its support but not sink into it by more than the mapping's
+    # tolerance: its collision vertices, world frame, against each part (an inside test by
+    # ray parity and a Coal point distance for meshes, closed forms for planes and boxes).
+    pin.updateGeometryPlacements(model, data, gm, gd, arm.q_reference)
+    for i in arm.base_geometry:
+        oMg = plan.base * gd.oMg[i]
+        vertices = np.asarray(gm.geometryObjects[i].geometry.vertices()) @ oMg.rotation.T + oMg.translation
+        for part in task.environment_parts:
+            depth = _depth_inside(part, vertices)
+            assert depth <= MappingOptions().base_tolerance, (gm.geometryObjects[i].name, part.kind, depth)
     for t, oMb in enumerate(result.poses):
         q = plan.q[t]
         oMtarget = oMb * bMtool
@@ -419,7 +466,8 @@ def test_end_to_end_with_base_search(panda, solved, name):
     _check_plan_independently(fixed, task, result, panda)
 
 
-@pytest.mark.parametrize("name", ["sphere_roll", "box_step", "blob_pivot", "box_wall_pivot"])
+@pytest.mark.parametrize("name", ["sphere_roll", "box_step", "blob_pivot", "box_wall_pivot", "box_ledge",
+                                  "box_slope", "box_bowl"])
 def test_other_builtin_tasks_map_at_their_file_base(panda, name):
     task = load_builtin(name)
     result = solve(task.problem, task.points, loose_options(task))
@@ -551,6 +599,27 @@ def test_base_inside_the_environment_is_an_error(panda, solved):
         map_to_robot(result, task, panda, base_from_xyz_yaw(0.0, 0.5, -0.3, 0.0))
 
 
+def test_base_inside_a_mesh_environment_is_an_error(panda):
+    """Coal reports a mesh-mesh contact without a depth: the base link standing at z = 0 on
+    box_ledge's 3 cm step (x > 0.5) must still be refused, and the same base on the lower
+    floor accepted; the depth is checked against this file's own inside test."""
+    task = load_builtin("box_ledge")
+    scene = CollisionScene(panda, task.environment_parts, task.mesh)
+    for x, sunk in ((0.7, True), (0.3, False)):
+        base = base_from_xyz_yaw(x, 0.15, 0.0, 0.0)
+        scene.set_base(base)
+        depth, _ = scene.base_penetration()
+        data = panda.model.createData()
+        gd = pin.GeometryData(panda.collision_model)
+        pin.updateGeometryPlacements(panda.model, data, panda.collision_model, gd, panda.q_reference)
+        i = panda.base_geometry[0]
+        oMg = base * gd.oMg[i]
+        vertices = np.asarray(panda.collision_model.geometryObjects[i].geometry.vertices())
+        expected = _depth_inside(task.environment_parts[0], vertices @ oMg.rotation.T + oMg.translation)
+        assert depth == pytest.approx(expected, abs=1e-6)
+        assert (depth > MappingOptions().base_tolerance) == sunk, depth
+
+
 def test_result_and_task_that_do_not_belong_together(panda, solved):
     task, result = solved["box_push"]
     other, _ = solved["box_pivot"]
@@ -663,7 +732,8 @@ def test_every_builtin_arm_table_maps_onto_the_panda(panda):
     from stocs_pin.tasks import builtin_tasks
 
     with_arm = [n for n in builtin_tasks() if load_builtin(n).arm is not None]
-    assert {"box_push", "box_pivot", "box_board", "box_shelf", "box_wall_pivot"} <= set(with_arm)
+    assert {"box_push", "box_pivot", "box_board", "box_shelf", "box_wall_pivot", "box_ledge", "box_slope",
+            "box_bowl"} <= set(with_arm)
     for name in ("box_board", "box_shelf"):  # mesh tasks (the others, box_wall_pivot too, are tested above)
         task = load_builtin(name)
         result = solve_task(task)
