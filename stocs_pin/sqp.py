@@ -858,9 +858,10 @@ class SQPSolver:
             if viol0 <= tol:
                 return Status.CONVERGED, "", it
             violations.append(viol0)
-            out_of_budget = run.used >= run.budget and not (finish and self._finishing(violations, run))
-            if out_of_budget or (limit is not None and used_here >= limit):
+            if run.used >= run.budget and not (finish and self._finishing(violations, run)):
                 return Status.ITERATION_LIMIT, f"QP budget of {run.budget} used", it
+            if limit is not None and used_here >= limit:
+                return Status.ITERATION_LIMIT, f"limit of {limit} QP(s) for this call used", it
             merits.append(merit0)
             w = opts.stall_window
             if elastic_run >= w and merit0 > (1.0 - opts.stall_decrease) * merits[-1 - w]:
