@@ -163,7 +163,7 @@ def select(
     rotations: np.ndarray,
     positions: np.ndarray,
     index_sets: list[np.ndarray],
-    deep: float | None = None,
+    keep_deeper_than: float | None = None,
 ) -> list[np.ndarray]:
     """One oracle call: ``index_sets`` (per step, cloud indices) grown by the oracle.
 
@@ -172,9 +172,9 @@ def select(
         closest: closest-point query of the object's cloud against the environment.
         rotations, positions: the current poses, (T, 3, 3) and (T, 3).
         index_sets: the previous index sets Y^{k-1}_t.
-        deep: a step's closest point at its own pose that penetrates deeper than this (m)
-            is added even within ``uniqueness`` of an index point, which evidently does
-            not keep it out. None (the paper's rule): never.
+        keep_deeper_than: a step's closest point at its own pose that penetrates deeper
+            than this (m) is added even within ``uniqueness`` of an index point, which
+            evidently does not keep it out. None (the paper's rule): never.
     """
     T = len(positions)
     cloud = closest.cloud
@@ -199,7 +199,9 @@ def select(
     dist, index = dist.reshape(T, n_per), index.reshape(T, n_per)
     candidates = [index[t][dist[t] < options.d_max] for t in range(T)]
     # Column 0 is each step's own pose (the disturbed poses follow).
-    forced = [index[t, :1][dist[t, :1] < -deep] if deep is not None else index[t, :0] for t in range(T)]
+    none = np.zeros(0, dtype=np.int64)
+    forced = [index[t, :1][dist[t, :1] < -keep_deeper_than] if keep_deeper_than is not None else none
+              for t in range(T)]
     if options.kind is OracleKind.MVO:
         shared = np.concatenate(candidates) if candidates else np.zeros(0, np.int64)
         candidates = [shared] * T

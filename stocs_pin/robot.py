@@ -934,8 +934,11 @@ class CollisionScene:
                     depth,
                     max(cres.getContact(c).penetration_depth for c in range(cres.numContacts())),
                 )
-            if hit and e in self.env_sdf and hasattr(go_i.geometry, "vertices"):
-                # The deepest vertex of the base link in the mesh part (world frame).
+            if e in self.env_sdf and hasattr(go_i.geometry, "vertices"):
+                # The deepest vertex of the base link in the mesh part (world frame); also
+                # without a hit: a link wholly inside the solid crosses no triangle. (A link
+                # given as a Coal primitive has no vertices; Coal's primitive-mesh collision
+                # reports its depth above.)
                 oMg = self.base * self.geom_data.oMg[i]
                 world = np.asarray(go_i.geometry.vertices()) @ oMg.rotation.T + oMg.translation
                 depth = max(depth, float(-np.min(self.env_sdf[e].distance(world))))

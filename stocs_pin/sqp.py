@@ -86,8 +86,8 @@ class Status(enum.Enum):
     the iterate is that stage's solution. Not a success by itself: the STOCS loop stops
     there (growing the index set does not tighten a relaxation), and the independent check
     with the tolerances of ``eps_min`` decides; unless the QP budget stopped the tighter
-    stage (:attr:`SQPResult.out_of_budget`): the loop then resumes at that stage's ``eps``
-    with the next outer iteration's budget."""
+    stage (:attr:`SQPResult.out_of_budget`): the loop then resumes at ``SQPResult.eps``
+    (the converged looser relaxation) with the next outer iteration's budget."""
 
 
 @dataclass(frozen=True)
@@ -209,10 +209,11 @@ INTERRUPT_HALVINGS = 8
 #: The final stage (at eps_min) may run past the QP budget by up to FINISH_EXTRA QPs while
 #: each of its last FINISH_WINDOW QPs cut the scaled violation by FINISH_RATE or more: a
 #: stage converging at that rate reaches the tolerance in a few more QPs, and stopping it
-#: leaves the looser relaxation, which fails the true-contact check. Found on box_ledge
+#: leaves the looser relaxation, which fails the true-contact check. Chosen on box_ledge
 #: (seed 3: 8 QPs at a rate of 0.21 per QP, stopped at 3.3e-7 by the budget of 20, true
-#: contact in 2 more); checked on the held-out tasks of tools/check_constants.py and Table II
-#: (README: "Finishing a converging stage").
+#: contact in 2 more). Held out (tools/check_constants.py, the mesh tasks but box_ledge, and
+#: Table II): it never fires there, so FINISH_EXTRA = 0 gives the same solves (README: "When
+#: the QP budget ends a converging solve").
 FINISH_EXTRA = 5
 FINISH_WINDOW = 3
 FINISH_RATE = 0.5
@@ -267,7 +268,9 @@ class SQPOptions:
     """Settings of :class:`SQPSolver`.
 
     Attributes:
-        max_iterations: total QP budget of one :meth:`SQPSolver.solve`. Default 60.
+        max_iterations: total QP budget of one :meth:`SQPSolver.solve`. Default 60. (A
+            final stage still converging fast when it runs out may take up to
+            :data:`FINISH_EXTRA` more.)
         tolerance: final feasibility tolerance on the largest scaled constraint violation
             (rows are divided by the weight m g, weight x object size, object size, ...).
             Default 1e-8.
@@ -859,7 +862,8 @@ class SQPSolver:
                 return Status.CONVERGED, "", it
             violations.append(viol0)
             if run.used >= run.budget and not (finish and self._finishing(violations, run)):
-                return Status.ITERATION_LIMIT, f"QP budget of {run.budget} used", it
+                extra = f" (and {run.used - run.budget} more to finish)" if run.used > run.budget else ""
+                return Status.ITERATION_LIMIT, f"QP budget of {run.budget} used{extra}", it
             if limit is not None and used_here >= limit:
                 return Status.ITERATION_LIMIT, f"limit of {limit} QP(s) for this call used", it
             merits.append(merit0)

@@ -63,7 +63,9 @@ class StocsOptions:
         oracle: contact-selection oracle and its parameters.
         sqp: inner solver settings.
         max_outer_iterations: outer iteration cap. Default 20.
-        inner_iterations: QP budget of the first outer iteration. Default 20.
+        inner_iterations: QP budget of the first outer iteration. Default 20. (A final
+            stage still converging fast when it runs out may take up to
+            :data:`~stocs_pin.sqp.FINISH_EXTRA` more.)
         inner_iterations_growth: extra QPs allowed per further outer iteration. Default 5.
         penetration_tolerance: largest accepted penetration of any cloud point at any step,
             m. Default 1e-3 (1 mm).
@@ -109,6 +111,13 @@ class StocsOptions:
             out (sofa_pillow, with the paper's 5 mm uniqueness: a point 1.14 mm inside the
             armrest, 4.7 mm from the index point that carries the load; without the rule the
             loop stopped there, "stalled"). False is the paper's rule. Default True.
+        resume_relaxed: an inner solve that ends relaxed because the QP budget stopped its
+            tighter stage or its polishing (:attr:`~stocs_pin.sqp.SQPResult.out_of_budget`)
+            does not end the loop while more QPs and outer iterations are to come: the next
+            outer iteration, if the oracle adds no point, starts at the relaxation reached
+            (its solution), skipping the load-shedding restart of the tighter stage (the
+            stopped stage's own progress is not kept). box_ledge seed 5 succeeds so, in 2
+            outer iterations. False ends the loop there, as the paper's. Default True.
         time_limit: wall-clock budget of the loop, s, or None (no limit, the default). It
             is checked after every accepted SQP step (through the SQP ``interrupt`` hook)
             and after every outer iteration; a solve that reaches it stops with status
@@ -128,6 +137,7 @@ class StocsOptions:
     second_contact_reach: float = 2e-3
     mesh_refinement: float = 1e-3
     deep_candidates: bool = True
+    resume_relaxed: bool = True
     time_limit: float | None = None
     verbose: bool = False
 
@@ -403,7 +413,7 @@ def solve(
     history: list[list[np.ndarray]] = []
     logs: list[OuterIterationLog] = []
     status, message, success = Status.ITERATION_LIMIT, "outer iteration limit reached", False
-    sqp_res, timed_out = None, None
+    sqp_res, timed_out, resumable = None, None, False
     # Where the environment's gradient is reliable at any depth (the half-space), a sinking
     # step itself is handed back: its deepest points are the most telling. Elsewhere it is
     # shortened to stay within the limit, so that no cloud point is carried past a medial
@@ -416,7 +426,7 @@ def solve(
     for k in range(1, opts.max_outer_iterations + 1):
         t_iter = time.perf_counter()
         new_sets = select(opts.oracle, closest, it.rotations, it.positions, index_sets,
-                          deep=opts.penetration_tolerance if opts.deep_candidates else None)
+                          keep_deeper_than=opts.penetration_tolerance if opts.deep_candidates else None)
         if opts.support_points and sqp_res is not None and _ended_infeasible(sqp_res):
             new_sets = _add_support_points(opts, problem, mpcc, ws, it, closest, new_sets)
         new_contacts = _contacts(problem, cloud, new_sets, contact_sets, it, opts.second_contact_reach)
@@ -438,9 +448,9 @@ def solve(
         # is infeasible, and proving it costs proxsuite its iteration cap.
         start_elastic = bool(grew and k > 1 and mpcc.index_penetration(it) > 0.0)
         interrupt = _with_deadline(interrupt, t_start, opts.time_limit)
-        # A relaxed solve that the budget stopped resumes at its relaxation, unless the oracle
-        # changed the problem (then the homotopy starts again).
-        resume = not grew and sqp_res is not None and sqp_res.status is Status.RELAXED and sqp_res.out_of_budget
+        # A relaxed solve that the budget stopped resumes at the relaxation it reached, unless
+        # the oracle changed the problem (then the homotopy starts again).
+        resume = not grew and resumable
         sqp_res = solver.solve(mpcc, it, workspace=ws, max_iterations=budget, interrupt=interrupt,
                                shorten_interrupted=shorten_sinking, start_elastic=start_elastic,
                                eps_start=sqp_res.eps if resume else None)
@@ -462,7 +472,10 @@ def solve(
             e = logs[-1]
             log.info("%5d %8.2f %5d %10.2e %10.2e %10.2e %7.2fs", k, e.index_points, e.sqp_iterations,
                      e.penetration, e.complementarity, e.balance, e.time)
-        ended = sqp_res.ended_near_solution or (sqp_res.status is Status.RELAXED and not sqp_res.out_of_budget)
+        # Resumable: stopped by the budget, with more QPs and outer iterations to come.
+        resumable = (sqp_res.status is Status.RELAXED and sqp_res.out_of_budget and opts.resume_relaxed
+                     and opts.inner_iterations_growth > 0 and k < opts.max_outer_iterations)
+        ended = sqp_res.ended_near_solution or (sqp_res.status is Status.RELAXED and not resumable)
         if ended and penetration <= opts.penetration_tolerance:
             added = refine.deepest(it) if refine is not None else {}
             if not added:

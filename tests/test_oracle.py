@@ -85,16 +85,16 @@ def test_uniqueness_and_growth_only():
 
 def test_a_deep_point_joins_despite_uniqueness_and_only_when_deep():
     """The index point at the origin sits on the plane; a point 4 mm from it (inside the
-    5 mm uniqueness radius) is the step's closest point. Deeper than ``deep`` it joins the
-    index set anyway (the index point evidently does not keep it out); shallower, or with
-    the paper's rule (deep=None), uniqueness rejects it."""
+    5 mm uniqueness radius) is the step's closest point. Deeper than ``keep_deeper_than``
+    it joins the index set anyway (the index point evidently does not keep it out);
+    shallower, or with the paper's rule (None), uniqueness rejects it."""
     cloud = np.array([[0.0, 0.0, 0.0], [0.004, 0.0, -0.002], [0.05, 0.05, 0.05]])
     closest = ClosestPoints(cloud, HalfSpace())
     R, opts = np.eye(3)[None], OracleOptions(kind=OracleKind.TAMVO, d_max=0.01, uniqueness=0.005)
     old = [np.array([0], dtype=np.int64)]
     sunk = np.array([[0.0, 0.0, 0.0]])  # the second point 2 mm inside the plane
-    assert select(opts, closest, R, sunk, old, deep=1e-3)[0].tolist() == [0, 1]
-    assert select(opts, closest, R, sunk, old, deep=3e-3)[0].tolist() == [0]
+    assert select(opts, closest, R, sunk, old, keep_deeper_than=1e-3)[0].tolist() == [0, 1]
+    assert select(opts, closest, R, sunk, old, keep_deeper_than=3e-3)[0].tolist() == [0]
     assert select(opts, closest, R, sunk, old)[0].tolist() == [0]
 
 

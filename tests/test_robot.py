@@ -344,7 +344,10 @@ def _depth_inside(part, points: np.ndarray) -> float:
     assert part.kind == "mesh", part.kind
     v, f = np.asarray(part.mesh.vertices), np.asarray(part.mesh.faces)
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    # Parity of the crossings of an upward ray from each point with the triangles.
+    # Parity of the crossings of an upward ray from each point with the triangles; the
+    # points are nudged off the mesh's vertex lines (a ray through an edge shared by two
+    # triangles would count twice).
+    points = points + np.array([1.234567e-7, 2.345678e-7, 0.0])
     det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
     ok = np.abs(det) > 1e-15  # vertical faces never cross a vertical ray
     a, b, c, det = a[ok], b[ok], c[ok], det[ok]
@@ -601,18 +604,19 @@ def test_base_inside_the_environment_is_an_error(panda, solved):
 
 def test_base_inside_a_mesh_environment_is_an_error(panda):
     """Coal reports a mesh-mesh contact without a depth: the base link standing at z = 0 on
-    box_ledge's 3 cm step (x > 0.5) must still be refused, and the same base on the lower
-    floor accepted; the depth is checked against this file's own inside test."""
+    box_ledge's 3 cm step (x > 0.5) or buried in it must still be refused, and the same base
+    on the lower floor accepted; the depth is checked against this file's own inside test."""
     task = load_builtin("box_ledge")
     scene = CollisionScene(panda, task.environment_parts, task.mesh)
-    for x, sunk in ((0.7, True), (0.3, False)):
-        base = base_from_xyz_yaw(x, 0.15, 0.0, 0.0)
+    data, gd = panda.model.createData(), pin.GeometryData(panda.collision_model)
+    pin.updateGeometryPlacements(panda.model, data, panda.collision_model, gd, panda.q_reference)
+    i = panda.base_geometry[0]
+    # On the step (3 cm in), on the lower floor, and wholly inside the solid (no triangle
+    # crossed: Coal reports no contact at all there).
+    for x, z, sunk in ((0.7, 0.0, True), (0.3, 0.0, False), (0.7, -0.2, True)):
+        base = base_from_xyz_yaw(x, 0.15, z, 0.0)
         scene.set_base(base)
         depth, _ = scene.base_penetration()
-        data = panda.model.createData()
-        gd = pin.GeometryData(panda.collision_model)
-        pin.updateGeometryPlacements(panda.model, data, panda.collision_model, gd, panda.q_reference)
-        i = panda.base_geometry[0]
         oMg = base * gd.oMg[i]
         vertices = np.asarray(panda.collision_model.geometryObjects[i].geometry.vertices())
         expected = _depth_inside(task.environment_parts[0], vertices @ oMg.rotation.T + oMg.translation)

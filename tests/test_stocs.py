@@ -247,11 +247,24 @@ def test_mesh_refinement_catches_what_a_sparse_cloud_misses():
     assert physics.mesh.max_penetration <= 1e-3
 
 
-def test_a_relaxed_solve_stopped_by_the_budget_resumes_at_its_relaxation():
-    """With 2 QPs for the first inner solve, box_slope ends it at eps 1e-2 (SQPResult
-    out_of_budget): that is not the end of the loop, as a relaxed solve whose tighter stage
-    failed is. The next outer iteration (the oracle added no point) resumes at the
-    relaxation reached instead of starting the homotopy again, and ends in true contact."""
+def test_a_relaxed_solve_stopped_by_the_budget_resumes_at_its_relaxation(monkeypatch):
+    """With 2 QPs for the first inner solve, box_slope ends it relaxed at eps 1e-4
+    (SQPResult out_of_budget): that is not the end of the loop, as a relaxed solve whose tighter stage
+    failed is. The next outer iteration (the oracle added no point) starts at the
+    relaxation reached and ends in true contact; with resume_relaxed off the loop ends at
+    the relaxed plan, which fails the check."""
+    from stocs_pin.sqp import SQPSolver
+
+    starts = []
+    original = SQPSolver.solve
+
+    def recording(self, mpcc, iterate, *args, **kwargs):
+        starts.append(kwargs.get("eps_start"))
+        out = original(self, mpcc, iterate, *args, **kwargs)
+        starts.append(out.eps)
+        return out
+
+    monkeypatch.setattr(SQPSolver, "solve", recording)
     task = load_builtin("box_slope")
     options = replace(stocs_options_for(task), inner_iterations=2, inner_iterations_growth=1)
     result = solve_task(task, options)
@@ -259,4 +272,7 @@ def test_a_relaxed_solve_stopped_by_the_budget_resumes_at_its_relaxation():
     first, second = result.iterations[:2]
     assert first.sqp_status == "relaxed" and first.sqp_iterations == 2
     assert second.index_points == first.index_points
-    assert second.qps[0].eps < options.sqp.scholtes.eps_initial
+    # [eps_start, eps reached] per inner solve: the second starts where the first ended.
+    assert starts[0] is None and starts[2] == starts[1] < options.sqp.scholtes.eps_initial
+    stopped = solve_task(task, replace(options, resume_relaxed=False))
+    assert not stopped.success and len(stopped.iterations) == 1, stopped.message

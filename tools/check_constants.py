@@ -33,6 +33,7 @@ from stocs_pin.tasks import load_builtin  # noqa: E402
 
 HELD_OUT = ("box_board", "box_wall", "box_corner", "box_shelf", "cylinder_wall", "box_wall_pivot", "box_step",
             "box_slope", "box_ledge", "box_bowl", "cylinder_curve")
+# box_ledge chose FINISH_EXTRA and resume_relaxed: leave it out when checking those.
 
 
 def variants():
@@ -58,6 +59,11 @@ def variants():
          lambda o: replace(o, sqp=replace(o.sqp, scholtes=replace(o.sqp.scholtes, polish_iterations=3)))),
         ("polish_iterations = 12", {},
          lambda o: replace(o, sqp=replace(o.sqp, scholtes=replace(o.sqp.scholtes, polish_iterations=12)))),
+        # Chosen on box_ledge (seeds 3 and 5; hold it out with --tasks).
+        ("FINISH_EXTRA = 0 (finishing off)", {"FINISH_EXTRA": 0}, lambda o: o),
+        ("resume_relaxed = False", {}, lambda o: replace(o, resume_relaxed=False)),
+        # Found on sofa_pillow.
+        ("deep_candidates = False", {}, lambda o: replace(o, deep_candidates=False)),
     ]
 
 

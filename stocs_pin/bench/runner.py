@@ -47,7 +47,8 @@ log = logging.getLogger("stocs_pin.bench")
 #: solves and the hand-back on sinking) and ``"paper"`` (Alg. 1 as published).
 LOOPS = ("stocs_pin", "paper")
 #: The StocsOptions overrides that make our loop the paper's Alg. 1.
-PAPER_LOOP = {"support_points": 0, "exchange_penetration": float("inf"), "deep_candidates": False}
+PAPER_LOOP = {"support_points": 0, "exchange_penetration": float("inf"), "deep_candidates": False,
+              "resume_relaxed": False}
 CHANNEL_DIR = "channel"
 
 _TASKS: dict[str, PaperTask] = {}  # read by the worker processes (fork)
