@@ -14,7 +14,7 @@ from stocs_pin.tasks import load_builtin
 from stocs_pin.verify import check, mesh_check
 
 MESH_TASKS = ["box_board", "box_wall", "box_corner", "box_shelf", "cylinder_wall", "box_wall_pivot",
-              "box_slope", "box_ledge", "box_bowl", "cylinder_curve"]
+              "box_slope", "box_ledge", "box_bowl", "cylinder_curve", "box_wall_slide"]
 
 
 @pytest.fixture(scope="module", params=MESH_TASKS)
@@ -214,3 +214,24 @@ def test_a_final_stage_converging_when_the_budget_ends_may_finish(monkeypatch):
     monkeypatch.setattr(sqp, "FINISH_EXTRA", 0)
     cut = solve_task(task, options)
     assert not cut.success and cut.status == "check_failed" and cut.message.startswith("relaxed"), cut.message
+
+
+@pytest.mark.parametrize("solved", ["box_wall_slide"], indirect=True)
+def test_box_wall_slide_leans_on_the_wall(solved):
+    """Pushed at 45 deg into the wall, the sliding cube leans on it: at every moving step
+    contacts on the wall face (y = 0.6) carry a normal force of at least 10 % of the
+    weight (the file's pyramid argument gives 0.70 N under the weight alone), and the
+    wall's and the floor's friction both oppose the slide (-x)."""
+    task, _, result = solved
+    assert result.success, result.message
+    weight = task.problem.body.mass * 9.81
+    wall_y = 0.6
+    for t in range(1, len(result.poses)):
+        world, _, forces = _loaded_contacts(task, result, t)
+        on_wall = world[:, 1] > wall_y - 1e-4
+        on_floor = world[:, 2] < 1e-4
+        assert np.all(on_wall | on_floor), f"step {t}: a load neither on the wall nor on the floor"
+        assert on_wall.any() and on_floor.any(), f"step {t}: not on both surfaces"
+        wall = forces[on_wall].sum(axis=0)
+        assert -wall[1] >= 0.1 * weight, f"step {t}: the wall carries {-wall[1]:.3f} N"
+        assert wall[0] < 0.0 and forces[on_floor].sum(axis=0)[0] < 0.0, f"step {t}: friction along the slide"
