@@ -345,7 +345,8 @@ def _verbosity_flags(parser, after_command: bool) -> None:
     suffix = "_after" if after_command else ""
     parser.add_argument("-v", "--verbose", action="count", default=0, dest="verbose" + suffix,
                         help="more output (repeatable)")
-    parser.add_argument("-q", "--quiet", action="store_true", dest="quiet" + suffix, help="only errors")
+    parser.add_argument("-q", "--quiet", action="store_true", dest="quiet" + suffix,
+                        help="no headers, progress or log lines: only the result summary and errors")
 
 
 def build_parser() -> argparse.ArgumentParser:
