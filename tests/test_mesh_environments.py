@@ -60,15 +60,12 @@ def test_box_wall_pivot_turns_about_its_edge_and_ends_on_the_wall(solved):
     physics of the plan is checked by the test above)."""
     task, _, result = solved
     assert result.success, result.message
-    weight = task.problem.body.mass * 9.81
-    cloud = np.vstack([task.points, result.refined_points])
     edge_y, wall_y = 0.575, 0.6  # the file's pivot line (far bottom edge) and wall face
     spacing = 0.005  # the file's cloud resolution: no sample lies exactly on the edge
     previous = {}
-    for t, (idx, forces) in enumerate(zip(result.contact_indices, result.contact_forces)):
-        X = result.poses[t]
-        world = cloud[idx] @ X.rotation.T + X.translation
-        on_floor = (np.linalg.norm(forces, axis=1) > 0.01 * weight) & (world[:, 2] < 1e-4)
+    for t in range(len(result.poses)):
+        world, _, _, idx = _loaded_contacts(task, result, t, with_indices=True)
+        on_floor = world[:, 2] < 1e-4
         assert on_floor.any(), f"step {t}: no loaded contact on the floor"
         assert result.robot_forces[t].sum(axis=0)[1] > 0.0, f"step {t}: robot not pushing towards the wall"
         if t == 0:  # the cube at rest on its face: its load anywhere under it
@@ -91,15 +88,17 @@ def test_box_wall_pivot_turns_about_its_edge_and_ends_on_the_wall(solved):
     assert goal.penetration[0] <= 1e-3
 
 
-def _loaded_contacts(task, result, t, share=0.01):
-    """World positions, object-frame positions and forces of the contacts of step ``t``
-    that carry more than ``share`` of the weight, rebuilt from the cloud and the pose."""
+def _loaded_contacts(task, result, t, share=0.01, with_indices=False):
+    """World positions, object-frame positions and forces (and, ``with_indices``, cloud
+    indices) of the contacts of step ``t`` that carry more than ``share`` of the weight,
+    rebuilt from the cloud and the pose."""
     cloud = np.vstack([task.points, result.refined_points])
     idx, forces = result.contact_indices[t], result.contact_forces[t]
     loaded = np.linalg.norm(forces, axis=1) > share * task.problem.body.mass * 9.81
     X = result.poses[t]
     body = cloud[idx[loaded]]
-    return body @ X.rotation.T + X.translation, body, forces[loaded]
+    out = body @ X.rotation.T + X.translation, body, forces[loaded]
+    return (*out, idx[loaded]) if with_indices else out
 
 
 @pytest.mark.parametrize("solved", ["box_slope"], indirect=True)

@@ -332,6 +332,16 @@ def test_patch_frame_and_targets(panda):
 
 
 # =========================================================================== end to end
+def _mesh_bvh(mesh) -> coal.BVHModelOBBRSS:
+    """A Coal BVH of a mesh, built here (not with the library's helper, which is under test)."""
+    bvh = coal.BVHModelOBBRSS()
+    bvh.beginModel(mesh.n_faces, mesh.n_vertices)
+    bvh.addVertices(np.asarray(mesh.vertices))
+    bvh.addTriangles(np.asarray(mesh.faces))
+    bvh.endModel()
+    return bvh
+
+
 def _depth_inside(part, points: np.ndarray) -> float:
     """Deepest penetration (m, >= 0) of ``points`` (world) into an environment part, written
     here independently of the library's signed distances."""
@@ -359,11 +369,7 @@ def _depth_inside(part, points: np.ndarray) -> float:
     inside = crossing.sum(axis=1) % 2 == 1
     if not inside.any():
         return 0.0
-    bvh = coal.BVHModelOBBRSS()
-    bvh.beginModel(len(part.mesh.faces), len(v))
-    bvh.addVertices(v)
-    bvh.addTriangles(np.asarray(part.mesh.faces))
-    bvh.endModel()
+    bvh = _mesh_bvh(part.mesh)
     depth = 0.0
     for p in points[inside]:  # a few vertices of one link
         req, res = coal.DistanceRequest(), coal.DistanceResult()
@@ -379,14 +385,6 @@ def _check_plan_independently(plan: ArmPlan, task, result, arm: Arm):
     bMpatch = patch_frame(pb.robot.points, pb.robot.normals, task.arm.patch_x)
     bMtool = bMpatch * task.arm.tool_offset
     lo, hi = model.lowerPositionLimit, model.upperPositionLimit
-    def mesh_bvh(mesh):
-        bvh = coal.BVHModelOBBRSS()
-        bvh.beginModel(mesh.n_faces, mesh.n_vertices)
-        bvh.addVertices(np.asarray(mesh.vertices))
-        bvh.addTriangles(np.asarray(mesh.faces))
-        bvh.endModel()
-        return bvh
-
     # The environment's parts as Coal shapes, written here from the task (planes and boxes,
     # and meshes in the world frame: the built-in tasks' parts).
     env = []
@@ -397,10 +395,10 @@ def _check_plan_independently(plan: ArmPlan, task, result, arm: Arm):
             shape = coal.Box(*(2 * part.sdf.half_extents))
             env.append((shape, coal.Transform3s(part.sdf.rotation, part.sdf.translation)))
         elif part.kind == "mesh":
-            env.append((mesh_bvh(part.mesh), coal.Transform3s()))
+            env.append((_mesh_bvh(part.mesh), coal.Transform3s()))
         else:
             raise AssertionError(f"no independent check for a {part.kind} part")
-    bvh = mesh_bvh(task.mesh)
+    bvh = _mesh_bvh(task.mesh)
     gm = arm.collision_model
     gd = pin.GeometryData(gm)
     patch = {gm.geometryObjects[i].name for i in arm.patch_geometry}
