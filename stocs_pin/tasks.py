@@ -22,6 +22,9 @@ Schema (SI units: m, kg, s, N, rad; all paths relative to the task file)
     resolution = 0.005                 # mesh only: point-cloud spacing, m; default 0.005
     sampling = "area"                  # mesh only: "area" | "blue_noise"; default "area"
     seed = 0                           # mesh only: sampling seed (int >= 0); default 0
+    sharp_edges = false                # mesh only: also points along the sharp edges, at most
+                                       # `resolution` apart, corners included; default false
+    sharp_edge_angle = 30.0            # mesh only: an edge is sharp above this dihedral, deg
     mass = 0.1                         # required, kg, > 0
     # com = [x, y, z]                  # optional; from the mesh (uniform density) if absent
     # inertia = [[..], [..], [..]]     # optional, about the com, kg m^2; from the mesh if absent
@@ -112,7 +115,7 @@ import pinocchio as pin
 from .geometry.mass import mass_properties
 from .geometry.mesh import MeshError, TriangleMesh, load_mesh
 from .geometry.parts import PartsMode, PartsOptions, mesh_environment
-from .geometry.pointcloud import load_point_cloud, sample_surface
+from .geometry.pointcloud import load_point_cloud, sample_surface, sharp_edge_points
 from .geometry.sdf import Box, Capsule, HalfSpace, SignedDistanceField, Sphere, Union
 from .oracle import OracleOptions
 from .problem import GRAVITY, Bounds, RigidObject, RobotContact, TrajectoryProblem
@@ -453,8 +456,8 @@ def _shape_phrase(shape: tuple) -> str:
 # =========================================================================== sections
 _TOP_KEYS = {"name", "description", "object", "environment", "robot", "start", "goal",
              "settings", "bounds", "oracle", "arm"}  # fmt: skip
-_OBJECT_KEYS = {"mesh", "points", "scale", "resolution", "sampling", "seed", "mass", "com",
-                "inertia"}  # fmt: skip
+_OBJECT_KEYS = {"mesh", "points", "scale", "resolution", "sampling", "seed", "sharp_edges",
+                "sharp_edge_angle", "mass", "com", "inertia"}  # fmt: skip
 _ENV_KEYS = {
     "plane": {"type", "normal", "offset"},
     "box": {"type", "position", "half_extents", "quaternion_xyzw", "quaternion_wxyz"},
@@ -517,6 +520,13 @@ def _read_object(reader: _Reader, base: Path, seed_override: int | None = None):
         except MeshError as exc:
             reader.key_error("mesh", f"cannot be loaded: {exc}")
         points = sample_surface(mesh, resolution, seed=seed, method=sampling)
+        sharp_angle = reader.number("sharp_edge_angle", 30.0, positive=True, unit="deg")
+        if not sharp_angle < 180.0:
+            reader.key_error("sharp_edge_angle", f"must be below 180 deg, got {sharp_angle:g}")
+        if reader.boolean("sharp_edges", False):
+            points = np.concatenate([points, sharp_edge_points(mesh, resolution, sharp_angle)])
+        elif reader.has("sharp_edge_angle"):
+            reader.key_error("sharp_edge_angle", "applies only with sharp_edges = true")
         if com is None or inertia is None:
             try:
                 props = mass_properties(mesh, mass=mass)
@@ -528,7 +538,7 @@ def _read_object(reader: _Reader, base: Path, seed_override: int | None = None):
             inertia = props.inertia if inertia is None else inertia
         extents = mesh.extents
     else:
-        for key in ("resolution", "sampling", "seed"):
+        for key in ("resolution", "sampling", "seed", "sharp_edges", "sharp_edge_angle"):
             if reader.has(key):
                 reader.key_error(key, "applies only to a mesh object (points are used as given)")
         if seed_override is not None:

@@ -14,6 +14,7 @@ from stocs_pin.geometry.pointcloud import (
     load_point_cloud,
     sample_count,
     sample_surface,
+    sharp_edge_points,
     surface_points_with_normals,
 )
 
@@ -184,3 +185,39 @@ def test_blue_noise_on_a_paper_mesh(paper_models):
     nearest = cKDTree(points).query(points, k=2)[0][:, 1]
     assert nearest.min() >= BLUE_NOISE_SPACING_FACTOR * 0.005 * (1 - 1e-9)
     assert len(points) == pytest.approx(sample_count(shoe, 0.005), rel=0.1)
+
+
+# ---------------------------------------------------------------------------- sharp edges
+def test_sharp_edge_points_lie_on_the_edges_of_a_box_and_include_its_corners():
+    extents = np.array([0.05, 0.04, 0.03])
+    half = extents / 2
+    points = sharp_edge_points(shapes.box(extents), 0.0045)
+    # On an edge: two coordinates at a face plane (the triangles' diagonals are flat).
+    on_planes = np.isclose(np.abs(points), half, atol=1e-12).sum(axis=1)
+    assert np.all(on_planes >= 2)
+    corners = points[on_planes == 3]
+    assert len(corners) == 8 and len(np.unique(corners, axis=0)) == 8
+    # Each of the 12 edges in ceil(length / spacing) = 12, 9 or 7 equal segments (k + 1
+    # points with its ends), and each corner, shared by 3 edges, once: 4 (12 + 9 + 7) + 12 - 16.
+    assert len(points) == 108
+    gaps = cKDTree(points).query(points, k=2)[0][:, 1]
+    assert gaps.max() <= 0.0045 + 1e-12
+
+
+def test_sharp_edge_points_follow_the_angle_and_ignore_welding_and_smooth_surfaces():
+    assert len(sharp_edge_points(shapes.icosphere(0.05, 4), 0.005)) == 0
+    # A 48-gon cylinder: its side edges turn by 7.5 deg, its two rims by 90 deg.
+    cylinder = shapes.cylinder(0.03, 0.1, 48)
+    rims = sharp_edge_points(cylinder, 0.005)
+    assert len(rims) == 96 and set(np.round(rims[:, 2], 12)) == {0.0, 0.1}
+    assert len(sharp_edge_points(cylinder, 0.005, angle=5.0)) > 96
+    # Unwelded (every triangle its own vertices, as an STL): the same points.
+    box = shapes.box((0.05, 0.05, 0.05))
+    from stocs_pin.geometry.mesh import TriangleMesh
+
+    soup = TriangleMesh(box.triangles.reshape(-1, 3), np.arange(3 * box.n_faces).reshape(-1, 3))
+    np.testing.assert_array_equal(sharp_edge_points(soup, 0.005), sharp_edge_points(box, 0.005))
+    with pytest.raises(ValueError, match="spacing"):
+        sharp_edge_points(box, 0.0)
+    with pytest.raises(ValueError, match="angle"):
+        sharp_edge_points(box, 0.005, angle=180.0)

@@ -10,6 +10,14 @@ Independent ("area") samples cluster, so their mean nearest-neighbour distance i
 about ``0.5 resolution``; blue-noise samples are at least ``0.72 resolution`` apart (mean
 about ``0.8 resolution``) for about the same count. Examples: a 0.05 m cube (0.015 m^2)
 gives 3750 points at 2 mm and 600 at 5 mm.
+
+Sharp edges
+-----------
+Surface samples almost never fall on an edge, so a cloud of a box has no point on its
+edges: the point nearest an edge is about ``0.5 resolution`` from it, and an edge that
+should touch a wall or sit in a concave corner touches nothing. ``sharp_edge_points``
+adds points along the mesh's sharp edges (dihedral angle above a threshold) and at their
+ends; task files ask for them with ``sharp_edges = true``.
 """
 
 from __future__ import annotations
@@ -29,6 +37,7 @@ __all__ = [
     "load_point_cloud",
     "sample_count",
     "sample_surface",
+    "sharp_edge_points",
     "surface_points_with_normals",
 ]
 
@@ -336,3 +345,46 @@ def sample_surface(
     :func:`surface_points_with_normals` for the parameters and the blue-noise variant.
     """
     return surface_points_with_normals(mesh, resolution, seed, method, count=count)[0]
+
+
+def sharp_edge_points(mesh: TriangleMesh, spacing: float, angle: float = 30.0) -> np.ndarray:
+    """Points along the sharp edges of ``mesh``, at most ``spacing`` apart, ends included.
+
+    An edge is sharp where the normals of its two faces differ by more than ``angle``
+    degrees (convex or concave); boundary edges of an open mesh and edges shared by more
+    than two faces are not sampled. Vertices are merged where bit-identical first, so an
+    unwelded mesh (an STL) has the same edges as a welded one. The ends of the edges (the
+    mesh's corners) appear once.
+
+    Returns:
+        (k, 3) points in the mesh frame, m; k = 0 for a mesh without sharp edges (a
+        smooth sphere at the default angle).
+    """
+    from .exact import pseudo_normals
+
+    spacing = float(spacing)
+    if not (np.isfinite(spacing) and spacing > 0):
+        raise ValueError(f"spacing must be a positive length in metres, got {spacing}")
+    angle = float(angle)
+    if not 0.0 < angle < 180.0:
+        raise ValueError(f"angle must be in (0, 180) degrees, got {angle}")
+    vertices, inverse = np.unique(mesh.vertices, axis=0, return_inverse=True)
+    faces = inverse.reshape(-1)[mesh.faces]
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])]
+    if not len(faces):
+        return np.zeros((0, 3))
+    normal, _, _, across, _ = pseudo_normals(vertices, faces)
+    tail, head = faces, np.roll(faces, -1, axis=1)  # edge e of a face: corner e -> e + 1
+    cos_between = np.einsum("fj,fej->fe", normal, across)
+    # Each manifold edge is seen from both faces; the half with tail < head stands for it.
+    # A boundary edge has its own face "across" (cos 1) and so is never sharp.
+    sharp = (cos_between < np.cos(np.radians(angle))) & (tail < head)
+    a, b = vertices[tail[sharp]], vertices[head[sharp]]
+    segments = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / spacing).astype(np.int64))
+    per_edge = segments + 1
+    edge = np.repeat(np.arange(len(a)), per_edge)
+    step = np.arange(per_edge.sum()) - np.repeat(np.cumsum(per_edge) - per_edge, per_edge)
+    t = (step / segments[edge])[:, None]
+    # (1 - t) a + t b is a and b exactly at the ends, so shared corners merge exactly.
+    points = (1.0 - t) * a[edge] + t * b[edge]
+    return np.unique(points, axis=0)
