@@ -11,6 +11,7 @@ from stocs_pin.geometry.mesh import load_mesh
 
 GENERATORS = {
     "box": lambda: shapes.box((0.1, 0.2, 0.3)),
+    "slanted_box": lambda: shapes.slanted_box((0.05, 0.05, 0.05), 15.0),
     "icosphere": lambda: shapes.icosphere(0.05, 3),
     "cylinder": lambda: shapes.cylinder(0.03, 0.1, 24),
     "bottle": lambda: shapes.bottle(0.035, 0.2, 32),
@@ -58,6 +59,14 @@ def test_sizes_and_volumes():
     cavity = 0.35 * 0.23 * 0.195
     assert basket.signed_volume == pytest.approx(0.36 * 0.24 * 0.2 - cavity, rel=1e-12)
     np.testing.assert_allclose(basket.bounds, [[-0.18, -0.12, 0], [0.18, 0.12, 0.2]], atol=1e-15)
+    # The slanted block: a cube less the wedge under its leaning +y side.
+    lean = np.radians(15.0)
+    slanted = shapes.slanted_box((0.05, 0.05, 0.05), 15.0)
+    assert slanted.signed_volume == pytest.approx(0.05**3 - 0.5 * 0.05 * 0.05 * 0.05 * np.tan(lean), rel=1e-12)
+    side = slanted.face_normals[slanted.face_normals[:, 1] > 0.5]
+    np.testing.assert_allclose(side, [[0.0, np.cos(lean), np.sin(lean)]] * 2, atol=1e-12)
+    with pytest.raises(ValueError, match="lean"):
+        shapes.slanted_box((0.05, 0.01, 0.05), 15.0)
     bottle = shapes.bottle(0.035, 0.2)
     top = bottle.vertices[np.isclose(bottle.vertices[:, 2], 0.2)]
     assert np.linalg.norm(top[:, :2], axis=1).max() == pytest.approx(0.4 * 0.035)

@@ -24,6 +24,7 @@ __all__ = [
     "bottle",
     "bowl",
     "box",
+    "slanted_box",
     "cell_union",
     "corner",
     "shelf",
@@ -155,6 +156,22 @@ def box(extents=(0.05, 0.05, 0.05)) -> TriangleMesh:
         ]
     )  # fmt: skip
     return TriangleMesh(corners * half, faces, source="box")
+
+
+def slanted_box(extents=(0.05, 0.05, 0.05), lean: float = 15.0) -> TriangleMesh:
+    """:func:`box` whose +y side leans in by ``lean`` degrees (its top edge moved by
+    ``-extents[2] tan(lean)`` along y): set against a wall at +y, only its bottom +y edge
+    touches the wall. Placed as :func:`box` is: its bottom face is the box's, centred
+    below the origin at z = -extents[2] / 2."""
+    if not 0.0 <= lean < 90.0:
+        raise ValueError(f"lean must be in [0, 90) degrees, got {lean}")
+    mesh = box(extents)
+    v = mesh.vertices.copy()
+    shift = float(np.asarray(extents, dtype=np.float64).reshape(3)[2]) * np.tan(np.radians(lean))
+    if not shift < float(np.asarray(extents, dtype=np.float64).reshape(3)[1]):
+        raise ValueError(f"lean {lean} deg moves the top +y edge past the -y side (extents {extents})")
+    v[(v[:, 1] > 0) & (v[:, 2] > 0), 1] -= shift
+    return TriangleMesh(v, mesh.faces, source="slanted_box")
 
 
 def icosphere(radius: float = 0.05, subdivisions: int = 3) -> TriangleMesh:
