@@ -9,12 +9,13 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from stocs_pin.geometry.pointcloud import sample_count
 from stocs_pin.stocs import solve_task, stocs_options_for
 from stocs_pin.tasks import load_builtin
 from stocs_pin.verify import check, mesh_check
 
 MESH_TASKS = ["box_board", "box_wall", "box_corner", "box_shelf", "cylinder_wall", "box_wall_pivot",
-              "box_slope", "box_ledge", "box_bowl", "cylinder_curve", "box_wall_slide"]
+              "box_slope", "box_ledge", "box_bowl", "cylinder_curve", "box_wall_slide", "edge_wall_slide"]
 
 
 @pytest.fixture(scope="module", params=MESH_TASKS)
@@ -234,3 +235,48 @@ def test_box_wall_slide_leans_on_the_wall(solved):
         wall = forces[on_wall].sum(axis=0)
         assert -wall[1] >= 0.1 * weight, f"step {t}: the wall carries {-wall[1]:.3f} N"
         assert wall[0] < 0.0 and forces[on_floor].sum(axis=0)[0] < 0.0, f"step {t}: friction along the slide"
+
+
+def test_area_samples_of_the_slanted_block_never_touch_floor_and_wall_at_once():
+    """Why edge_wall_slide asks for sharp_edges: at the start pose no area sample lies
+    within 0.1 mm of both the floor and the wall, while the edge samples of the bottom
+    +y edge lie on both."""
+    task = load_builtin("edge_wall_slide")
+    X = task.problem.start
+    n_surface = sample_count(task.mesh, 0.005)
+    world = task.points @ X.rotation.T + X.translation
+    in_crease = (world[:, 1] > 0.6 - 1e-4) & (world[:, 2] < 1e-4)
+    assert not in_crease[:n_surface].any()
+    assert in_crease[n_surface:].sum() == 11  # the edge in 10 segments, both ends included
+
+
+@pytest.mark.parametrize("solved", ["edge_wall_slide"], indirect=True)
+def test_edge_wall_slide_pushes_on_floor_and_wall_from_the_same_points(solved):
+    """The slanted block touches the wall only along its bottom +y edge, so the wall's load
+    (at least 10 % of the weight at every moving step; the box_wall_slide argument gives
+    0.70 N) goes through points in the crease; and at every step some of those points are
+    loaded by the floor as well: one point, two contacts (one per convex part of the
+    mesh), both carrying, the wall's share through them at least 10 % of the weight."""
+    task, _, result = solved
+    assert result.success, result.message
+    env = task.problem.environment
+    assert len(env.contact_parts) >= 2 and result.contact_parts is not None
+    weight = task.problem.body.mass * 9.81
+    # Which part is the wall: its exact normal at a point on the wall face is -y.
+    wall_face = np.array([[0.5, 0.6, 0.07]])
+    normals = [part.evaluate_exact(wall_face)[1][0] for part in env.contact_parts]
+    wall_parts = [p for p, n in enumerate(normals) if n[1] < -0.99]
+    assert wall_parts, normals
+    for t in range(1, len(result.poses)):
+        world, _, forces, idx = _loaded_contacts(task, result, t, with_indices=True)
+        parts = result.contact_parts[t][np.linalg.norm(result.contact_forces[t], axis=1)
+                                        > 0.01 * weight]
+        on_wall = np.isin(parts, wall_parts)
+        assert -forces[on_wall, 1].sum() >= 0.1 * weight, f"step {t}: the wall carries too little"
+        crease = world[on_wall]
+        assert np.all(crease[:, 1] > 0.6 - 1e-4) and np.all(crease[:, 2] < 1e-4), crease
+        assert np.all(forces[on_wall, 1] < 0.0), f"step {t}: a wall force pulls"
+        # Points with a loaded wall contact and a loaded floor contact (pressing up).
+        dual = on_wall & np.isin(idx, idx[~on_wall & (forces[:, 2] > 0.0)])
+        assert -forces[dual, 1].sum() >= 0.1 * weight, (
+            f"step {t}: the points loaded by floor and wall carry {-forces[dual, 1].sum():.3f} N of the wall's load")

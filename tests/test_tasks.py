@@ -28,7 +28,7 @@ from stocs_pin.tasks import (
 
 BUILTIN = ["blob_pivot", "box_board", "box_bowl", "box_corner", "box_ledge", "box_pivot", "box_push",
            "box_shelf", "box_slope", "box_step", "box_wall", "box_wall_pivot", "box_wall_slide",
-           "cylinder_curve", "cylinder_wall", "ltool_rotate", "sphere_roll"]
+           "cylinder_curve", "cylinder_wall", "edge_wall_slide", "ltool_rotate", "sphere_roll"]
 OBJECTS = MODELS_DIR / "objects"
 
 
@@ -105,9 +105,10 @@ def test_builtin_loads_and_rests_on_environment(tasks, name):
     # The common physical settings of the built-in tasks.
     assert (problem.n_steps, problem.dt, problem.friction) == (11, 0.1, 1.0)
     assert problem.quasi_dynamic and problem.sliding
-    # box_wall_slide's robot pushes into the wall with little friction, so that the wall must
-    # carry load (its file says why).
-    assert problem.robot is not None and problem.robot.friction == (0.1 if name == "box_wall_slide" else 1.0)
+    # box_wall_slide's and edge_wall_slide's robot pushes into the wall with little friction,
+    # so that the wall must carry load (their files say why).
+    assert problem.robot is not None
+    assert problem.robot.friction == (0.1 if name in ("box_wall_slide", "edge_wall_slide") else 1.0)
     assert 1 <= problem.robot.n_points <= 5
     assert problem.bounds.force == (0.0, 10.0)
     assert problem.body.mass == 0.1
@@ -124,7 +125,7 @@ def test_builtin_loads_and_rests_on_environment(tasks, name):
         assert abs(task.clearance(placement)) <= (5e-4 if name == "box_wall_pivot" else 1e-4)
     # Pushes are relaxed by 1 mm, rotations by 1 cm (README of models/tasks).
     pushes = ("box_push", "box_board", "box_wall", "box_corner", "box_shelf", "box_slope", "box_ledge",
-              "box_wall_slide")
+              "box_wall_slide", "edge_wall_slide")
     tolerance = 1e-3 if name in pushes else 1e-2
     assert problem.start_tolerance == problem.goal_tolerance == tolerance
 

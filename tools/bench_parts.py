@@ -9,9 +9,12 @@
    solve time, outer iterations, QPs, success (the independent check incl. Coal's mesh
    check), steps where an index point is in contact with two parts, and the largest normal
    force carried by a second part at such a point.
+3. A task whose plan must push on two parts with one point (``edge_wall_slide``: its file
+   has ``parts = "convex"`` and ``sharp_edges = true``), solved with each of the four
+   combinations of ``parts`` ("single" / "convex") and ``sharp_edges`` (false / true).
 
     python tools/bench_parts.py [--tasks box_wall,box_corner] [--meshes wall,corner,shelf]
-                                [--threshold 0.05]
+                                [--threshold 0.05] [--two-surface-tasks edge_wall_slide]
 """
 
 from __future__ import annotations
@@ -74,6 +77,19 @@ def convex_variant(task_path: Path, out: Path, threshold: float) -> Path:
     return out
 
 
+def settings_variant(task_path: Path, out: Path, parts: str, sharp_edges: bool) -> Path:
+    """The task file (which must say ``parts = "convex"`` and ``sharp_edges = true``) with
+    those two settings replaced, paths made absolute (written to ``out``)."""
+    text = task_path.read_text().replace('"../', f'"{task_path.parent.parent}/')
+    for line in ('parts = "convex"', "sharp_edges = true"):
+        if text.count(f"\n{line}") != 1:
+            raise SystemExit(f"{task_path.name}: expected one line '{line}'")
+    text = text.replace('\nparts = "convex"', f'\nparts = "{parts}"')
+    text = text.replace("\nsharp_edges = true", f"\nsharp_edges = {'true' if sharp_edges else 'false'}")
+    out.write_text(text)
+    return out
+
+
 def solve_row(label, path):
     t0 = time.perf_counter()
     task = load_task(path)
@@ -93,7 +109,7 @@ def solve_row(label, path):
                     f_i = np.linalg.norm(force[idx == i], axis=1)
                     second_force = max(second_force, float(np.sort(f_i)[-2]))
     v = result.verification or {}
-    print(f"  {label:24s} {len(task.problem.environment.contact_parts):5d} {load:8.2f} "
+    print(f"  {label:30s} {len(task.problem.environment.contact_parts):5d} {load:8.2f} "
           f"{result.time:8.2f} {result.outer_iterations:5d} {qps:4d} {str(result.success):>7s} "
           f"{len(two):9d} {second_force:12.3g} {1e3 * v.get('mesh_penetration', float('nan')):10.4f}  "
           f"{result.status}")
@@ -104,20 +120,29 @@ def main(argv=None) -> int:
     parser.add_argument("--tasks", default="box_wall,box_corner")
     parser.add_argument("--meshes", default="wall,corner,shelf")
     parser.add_argument("--threshold", type=float, default=PartsOptions.threshold)
+    parser.add_argument("--two-surface-tasks", default="edge_wall_slide",
+                        help="tasks solved with each combination of parts and sharp_edges")
     args = parser.parse_args(argv)
     if args.meshes:
         decomposition_rows([m for m in args.meshes.split(",") if m], args.threshold)
-    if args.tasks:
+    tasks = [t for t in args.tasks.split(",") if t]
+    two_surface = [t for t in args.two_surface_tasks.split(",") if t]
+    if tasks or two_surface:
         print("\nsolves (TAMVO+SD+TS, default options), this machine:")
-        print(f"  {'task':24s} {'parts':>5s} {'load (s)':>8s} {'solve (s)':>8s} {'outer':>5s} "
+        print(f"  {'task':30s} {'parts':>5s} {'load (s)':>8s} {'solve (s)':>8s} {'outer':>5s} "
               f"{'QPs':>4s} {'success':>7s} {'2-part steps':>9s} {'2nd force (N)':>12s} "
               f"{'mesh pen. (mm)':>10s}")
-        with tempfile.TemporaryDirectory() as tmp:
-            for name in [t for t in args.tasks.split(",") if t]:
-                path = TASKS_DIR / f"{name}.toml"
-                solve_row(f"{name} single", path)
-                solve_row(f"{name} convex", convex_variant(path, Path(tmp) / f"{name}_convex.toml",
-                                                           args.threshold))
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in tasks:
+            path = TASKS_DIR / f"{name}.toml"
+            solve_row(f"{name} single", path)
+            solve_row(f"{name} convex", convex_variant(path, Path(tmp) / f"{name}_convex.toml", args.threshold))
+        for name in two_surface:
+            path = TASKS_DIR / f"{name}.toml"
+            for parts in ("single", "convex"):
+                for sharp in (False, True):
+                    variant = settings_variant(path, Path(tmp) / f"{name}_{parts}_{sharp}.toml", parts, sharp)
+                    solve_row(f"{name} {parts}{' +edges' if sharp else ''}", variant)
     return 0
 
 

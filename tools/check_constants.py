@@ -32,7 +32,8 @@ from stocs_pin.stocs import solve, stocs_options_for  # noqa: E402
 from stocs_pin.tasks import load_builtin  # noqa: E402
 
 HELD_OUT = ("box_board", "box_wall", "box_corner", "box_shelf", "cylinder_wall", "box_wall_pivot", "box_step",
-            "box_slope", "box_ledge", "box_bowl", "cylinder_curve", "box_wall_slide")
+            "box_slope", "box_ledge", "box_bowl", "cylinder_curve", "box_wall_slide",
+            "edge_wall_slide")
 # box_ledge chose FINISH_EXTRA and resume_relaxed: leave it out when checking those.
 
 
