@@ -438,15 +438,37 @@ def pairs_within(mpcc: InnerMPCC, it: Iterate, eps: float, tolerance: float) -> 
     return bool(np.all(z[a] * z[b] <= (eps + tolerance) * Complementarity.pair_scale(mpcc)))
 
 
+@dataclass(frozen=True)
+class _QPLayout:
+    """What the QP step needs to know of an MPCC's structure (derived from it, never
+    changed): the time step of each variable, the rows of ``[C; A]`` ordered last within
+    their step (the balance rows: the inequality rows come first, then one bound row per
+    variable, then the equalities), and the variables each fixed by one equality row (the
+    slacks, eliminated before proxsuite)."""
+
+    column_steps: np.ndarray
+    hub_rows: np.ndarray
+    defined: np.ndarray
+
+    @classmethod
+    def of(cls, mpcc: InnerMPCC) -> _QPLayout:
+        n = mpcc.layout.size
+        return cls(np.searchsorted(mpcc.layout.step_base, np.arange(n), side="right") - 1,
+                   mpcc.rows.n_in + n + mpcc.rows["balance"].indices, mpcc.slack_mask())
+
+    @property
+    def key(self) -> tuple[int, int, int]:
+        """Hashes of the structure that a cached row order depends on."""
+        return (hash(self.column_steps.tobytes()), hash(self.hub_rows.tobytes()),
+                hash(self.defined.tobytes()))
+
+
 class SQPSolver:
     """SQP with Scholtes homotopy for :class:`~stocs_pin.mpcc.InnerMPCC` problems."""
 
     def __init__(self, options: SQPOptions | None = None):
         self.options = options or SQPOptions()
-        self._orders: dict = {}
-        self._column_steps = np.zeros(0, dtype=np.int64)  # time step of each variable
-        self._hub_rows = np.zeros(0, dtype=np.int64)  # rows of [C; A] ordered last in their step
-        self._defined = np.zeros(0, dtype=bool)  # variables each fixed by one equality row
+        self._orders: dict = {}  # row orders per sparsity pattern and layout (a cache only)
 
     # ------------------------------------------------------------------ merit
     def _violation(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float) -> tuple[float, float]:
@@ -462,7 +484,7 @@ class SQPSolver:
         return float(v.sum()), float(v.max()) if len(v) else 0.0
 
     # ------------------------------------------------------------------ QP
-    def _row_order(self, B: sp.csr_matrix, reduced: _ReducedQP | None = None) -> np.ndarray:
+    def _row_order(self, B: sp.csr_matrix, layout: _QPLayout, reduced: _ReducedQP | None = None) -> np.ndarray:
         """Fill-reducing order of the constraint rows, cached per sparsity pattern.
 
         proxsuite 0.8 orders its KKT matrix with Eigen's AMD, which moves every node without
@@ -474,29 +496,29 @@ class SQPSolver:
         then stay within one step and the few coupling rows. (All rows in one RCM order:
         equality rows first made the active block dense, nnz(L) 1.6M instead of ~20k on
         the box push; the step grouping halves the QP time again on dumped plane_koala and
-        plate_plate QPs, same solutions.) Within a step, its balance rows (``_hub_rows``),
+        plate_plate QPs, same solutions.) Within a step, its balance rows (``hub_rows``),
         which hold every force of the step, come after the others: eliminated early, they
         would join all the step's point rows into one dense block (RCM reaches them first).
-        Columns past ``self._column_steps`` (elastic variables, one row each) do not couple rows.
-        ``reduced``: ``B`` is the stacked rows of that eliminated QP (the steps and hub rows
-        are mapped to its columns and rows).
+        Columns past ``layout.column_steps`` (elastic variables, one row each) do not couple
+        rows. ``reduced``: ``B`` is the stacked rows of that eliminated QP (the steps and hub
+        rows are mapped to its columns and rows).
         """
-        key = (B.shape, B.nnz, hash(B.indptr.tobytes()), hash(B.indices.tobytes()), len(self._hub_rows))
+        key = (B.shape, B.nnz, hash(B.indptr.tobytes()), hash(B.indices.tobytes()), layout.key)
         if key not in self._orders:
             if len(self._orders) >= 8:  # plain and elastic, reduced and full, of the current layout
                 self._orders.clear()
-            steps, hubs = self._column_steps, self._hub_rows
+            steps, hubs = layout.column_steps, layout.hub_rows
             if reduced is not None:
                 steps, hubs = reduced.map_steps(steps), reduced.map_rows(hubs)
             self._orders[key] = _step_grouped_order(B, steps, hubs)
         return self._orders[key]
 
-    def _solve_qp(self, H, A, b, C, l, u, last_resort: bool = False):
+    def _solve_qp(self, layout: _QPLayout, H, A, b, C, l, u, last_resort: bool = False):
         """Solve ``min 1/2 x'Hx s.t. Ax = b, l <= Cx <= u`` (``H`` diagonal); returns
         ``(result, seconds, solved)`` with ``result.x`` the step and ``result.info``
         proxsuite's. Duals are not used.
 
-        The variables of ``self._defined`` (the slacks: each is fixed by one equality row,
+        The variables of ``layout.defined`` (the slacks: each is fixed by one equality row,
         ``s_phi = phi``, ``s_cone = mu lam_n - sum lam_f``, ``s_slip = ...``) are eliminated
         first (:func:`_eliminate_defined`): the QP proxsuite solves has half the variables
         per point and none of those equality rows, and the same solution. Where that QP
@@ -506,20 +528,21 @@ class SQPSolver:
         t0 = time.perf_counter()
         n = H.shape[0]
         defined = np.zeros(n, dtype=bool)
-        defined[:len(self._defined)] = self._defined
-        x, info = self._proxsuite(_eliminate_defined(H, A, b, C, l, u, defined), last_resort)
+        defined[:len(layout.defined)] = layout.defined
+        x, info = self._proxsuite(_eliminate_defined(H, A, b, C, l, u, defined), layout, last_resort)
         if info.status == proxsuite.proxqp.PROXQP_MAX_ITER_REACHED and defined.any():
             # The substitution changes proxsuite's path: on plane_mustard's first polishing
             # QP the reduced QP stopped at the cap (60 outer iterations) 5e-3 from the
             # solution that the full QP reached in 141 inner iterations.
-            x, info = self._proxsuite(_eliminate_defined(H, A, b, C, l, u, np.zeros(n, dtype=bool)), last_resort)
+            x, info = self._proxsuite(_eliminate_defined(H, A, b, C, l, u, np.zeros(n, dtype=bool)), layout,
+                                      last_resort)
         return _QPResult(x, info), time.perf_counter() - t0, info.status == proxsuite.proxqp.PROXQP_SOLVED
 
-    def _proxsuite(self, red: _ReducedQP, last_resort: bool):
+    def _proxsuite(self, red: _ReducedQP, layout: _QPLayout, last_resort: bool):
         """proxsuite on ``red`` (rows ordered by :meth:`_row_order`): ``(full step, info)``."""
         opts = self.options.qp
         B = sp.vstack([red.C, red.A]).tocsr()
-        order = self._row_order(B, red)
+        order = self._row_order(B, layout, red)
         B = B[order].tocsc()
         lo = np.concatenate([red.l, red.b])[order]
         hi = np.concatenate([red.u, red.b])[order]
@@ -839,11 +862,7 @@ class SQPSolver:
         # trades support force for a slow "sinking" velocity in the m v / dt term.
         weights[mpcc.motion_mask()] *= opts.motion_weight
         n = mpcc.layout.size
-        self._column_steps = np.searchsorted(mpcc.layout.step_base, np.arange(n), side="right") - 1
-        # Rows of [C; A] in _solve_qp: the inequality rows, one bound row per variable, then
-        # the equalities, whose balance rows are the hubs of their steps.
-        self._hub_rows = mpcc.rows.n_in + n + mpcc.rows["balance"].indices
-        self._defined = mpcc.slack_mask()
+        qp_layout = _QPLayout.of(mpcc)
         used_here = 0
         go_elastic = elastic and run.start_elastic and run.used == 0
         merits: list[float] = []  # l1 merit before each QP of this stage
@@ -894,7 +913,7 @@ class SQPSolver:
                 go_elastic = mpcc.index_penetration(it) > PLAIN_RETRY_DEPTH * mpcc.length_scale
             tried_plain = not go_elastic
             if tried_plain:
-                results, qp_time, solved = self._solve_qp(sp.diags(weights).tocsc(), A, b, C, l_all, u_all)
+                results, qp_time, solved = self._solve_qp(qp_layout, sp.diags(weights).tocsc(), A, b, C, l_all, u_all)
                 if solved:
                     retry_backoff = 1
                 elif elastic_run:
@@ -911,7 +930,7 @@ class SQPSolver:
                 # the equality and complementarity rows make it feasible, as SNOPT's elastic
                 # mode does; proxsuite's closest-feasible mode is the last resort.
                 H, A, C = _elastic(weights, A, C, mpcc.rows.complementarity_rows, opts.elastic_weight)
-                results, more, _ = self._solve_qp(H, A, b, C, l_all, u_all, last_resort=True)
+                results, more, _ = self._solve_qp(qp_layout, H, A, b, C, l_all, u_all, last_resort=True)
                 qp_time += more
                 # The quadratic penalty leaves part of the violation in e even when the
                 # linearisation is consistent, so elastic steps converge only linearly:

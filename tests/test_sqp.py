@@ -222,9 +222,9 @@ def test_start_elastic_skips_the_plain_attempt_and_still_converges():
     solver = SQPSolver(SQPOptions(scholtes=ScholtesOptions(eps_min=1e-6)))
     plain_qp = solver._solve_qp
 
-    def counting(H, A, b, C, l, u, last_resort=False):
+    def counting(layout, H, A, b, C, l, u, last_resort=False):
         calls.append(last_resort)
-        return plain_qp(H, A, b, C, l, u, last_resort)
+        return plain_qp(layout, H, A, b, C, l, u, last_resort)
 
     solver._solve_qp = counting
     res = solver.solve(mpcc, mpcc.initial_iterate(), start_elastic=True)
@@ -277,9 +277,9 @@ def plain_attempts_while_sunk(monkeypatch, depth, retry_depth):
         calls.append([])
         return linearize(ws, it, eps)
 
-    def recording_qp(H, A, b, C, l, u, last_resort=False):
+    def recording_qp(layout, H, A, b, C, l, u, last_resort=False):
         calls[-1].append("elastic" if last_resort else "plain")
-        return solve_qp(H, A, b, C, l, u, last_resort)
+        return solve_qp(layout, H, A, b, C, l, u, last_resort)
 
     monkeypatch.setattr(mpcc, "linearize", recording_linearize)
     solver._solve_qp = recording_qp
