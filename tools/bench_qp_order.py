@@ -32,7 +32,7 @@ from stocs_pin.stocs import solve
 class GlobalRCMSolver(sqp.SQPSolver):
     """The SQP with the previous row order: reverse Cuthill-McKee over all rows."""
 
-    def _row_order(self, B):
+    def _row_order(self, B, layout=None, reduced=None):
         key = (B.shape, B.nnz, hash(B.indptr.tobytes()), hash(B.indices.tobytes()))
         if key not in self._orders:
             self._orders.clear()
