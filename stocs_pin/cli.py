@@ -21,7 +21,7 @@ log = logging.getLogger("stocs_pin")
 def _geometry(args) -> int:
     from .geometry.mass import mass_properties
     from .geometry.mesh import load_mesh
-    from .geometry.pointcloud import sample_surface
+    from .geometry.pointcloud import sample_surface, sharp_edge_points
 
     mesh = load_mesh(args.mesh, scale=args.scale)
     t0 = time.perf_counter()
@@ -33,6 +33,11 @@ def _geometry(args) -> int:
     print(f"bounds        {np.round(lo, 4).tolist()} .. {np.round(hi, 4).tolist()} m")
     print(f"surface       {mesh.area:.5f} m^2, {cloud.shape[0]} points at {args.resolution * 1e3:g} mm "
           f"({t_sample * 1e3:.0f} ms)")
+    if not 0.0 < args.sharp_edge_angle < 180.0:
+        raise ValueError(f"--sharp-edge-angle must be in (0, 180) deg, got {args.sharp_edge_angle:g}")
+    edges = sharp_edge_points(mesh, args.resolution, args.sharp_edge_angle)
+    print(f"sharp edges   {len(edges)} points on the edges turning by more than {args.sharp_edge_angle:g} deg "
+          f"(what a task's sharp_edges = true adds)")
     if mesh.is_watertight():
         mp = mass_properties(mesh, mass=args.mass)
         print(f"mass          {mp.mass:g} kg, volume {mp.volume:.4e} m^3, com {np.round(mp.com, 5).tolist()} m")
@@ -412,6 +417,8 @@ def build_parser() -> argparse.ArgumentParser:
     geo.add_argument("--resolution", type=float, default=0.005, help="point spacing in m (default 0.005)")
     geo.add_argument("--mass", type=float, default=0.1, help="mass in kg (default 0.1)")
     geo.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    geo.add_argument("--sharp-edge-angle", type=float, default=30.0, metavar="DEG",
+                     help="dihedral angle above which an edge is sharp, deg (default 30)")
     geo.set_defaults(func=_geometry)
     return parser
 

@@ -20,6 +20,8 @@ def test_geometry_on_a_built_in_model(capsys):
     assert main(["geometry", str(MODELS / "objects" / "box.obj"), "--resolution", "0.01"]) == 0
     out = capsys.readouterr().out
     assert "watertight True" in out and "mass" in out
+    # 12 edges in 5 segments of 1 cm, each corner once: 12 * 6 - 16.
+    assert "sharp edges   56 points on the edges turning by more than 30 deg" in out
 
 
 def test_missing_file_is_exit_code_2_naming_the_file(capsys, tmp_path):
