@@ -246,6 +246,7 @@ def test_area_samples_of_the_slanted_block_never_touch_floor_and_wall_at_once():
     n_surface = sample_count(task.mesh, 0.005)
     world = task.points @ X.rotation.T + X.translation
     in_crease = (world[:, 1] > 0.6 - 1e-4) & (world[:, 2] < 1e-4)
+    assert len(task.points) == n_surface + 114  # the 12 edges in 118 segments, corners once
     assert not in_crease[:n_surface].any()
     assert in_crease[n_surface:].sum() == 11  # the edge in 10 segments, both ends included
 
