@@ -217,7 +217,29 @@ def test_sharp_edge_points_follow_the_angle_and_ignore_welding_and_smooth_surfac
 
     soup = TriangleMesh(box.triangles.reshape(-1, 3), np.arange(3 * box.n_faces).reshape(-1, 3))
     np.testing.assert_array_equal(sharp_edge_points(soup, 0.005), sharp_edge_points(box, 0.005))
+    # An exact multiple of the spacing gets no extra segment (0.07 / 0.01 > 7 in floats).
+    assert len(sharp_edge_points(shapes.box((0.07, 0.07, 0.07)), 0.01)) == 12 * 8 - 16
     with pytest.raises(ValueError, match="spacing"):
         sharp_edge_points(box, 0.0)
     with pytest.raises(ValueError, match="angle"):
         sharp_edge_points(box, 0.005, angle=180.0)
+
+
+def test_sharp_edge_points_ignore_orientation_errors_boundaries_and_zero_area_faces():
+    from stocs_pin.geometry.mesh import TriangleMesh
+
+    box = shapes.box((0.05, 0.05, 0.05))
+    reference = np.sort(sharp_edge_points(box, 0.005), axis=0)
+    # One side's two triangles reversed, or just one of them (a flat diagonal then joins
+    # two faces with opposite normals): the same edges.
+    for flipped in ([4, 5], [4]):
+        faces = box.faces.copy()
+        faces[flipped] = faces[flipped][:, ::-1]
+        points = np.sort(sharp_edge_points(TriangleMesh(box.vertices, faces), 0.005), axis=0)
+        assert points.shape == reference.shape
+        np.testing.assert_allclose(points, reference, atol=1e-15)
+    # An open flat square (boundary edges only) and the same with a zero-area face on its
+    # diagonal (load_mesh keeps those): no sharp edge.
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0.5, 0.5, 0]], dtype=float)
+    assert len(sharp_edge_points(TriangleMesh(v, np.array([[0, 1, 2], [0, 2, 3]])), 0.1)) == 0
+    assert len(sharp_edge_points(TriangleMesh(v, np.array([[0, 1, 2], [0, 2, 3], [0, 4, 2]])), 0.1)) == 0

@@ -13,11 +13,12 @@ gives 3750 points at 2 mm and 600 at 5 mm.
 
 Sharp edges
 -----------
-Surface samples almost never fall on an edge, so a cloud of a box has no point on its
-edges: the point nearest an edge is about ``0.5 resolution`` from it, and an edge that
-should touch a wall or sit in a concave corner touches nothing. ``sharp_edge_points``
-adds points along the mesh's sharp edges (dihedral angle above a threshold) and at their
-ends; task files ask for them with ``sharp_edges = true``.
+Surface samples almost never fall on an edge: a typical place on a box's edge is about
+``0.5 resolution`` from the nearest sample, so an edge that should touch a wall or sit in
+a concave corner is carried, if at all, by whichever sample happens to lie near it.
+``sharp_edge_points`` adds points along the mesh's sharp edges (where the normals of the
+two faces turn by more than a threshold angle) and at their ends; task files ask for them
+with ``sharp_edges = true``.
 """
 
 from __future__ import annotations
@@ -351,8 +352,10 @@ def sharp_edge_points(mesh: TriangleMesh, spacing: float, angle: float = 30.0) -
     """Points along the sharp edges of ``mesh``, at most ``spacing`` apart, ends included.
 
     An edge is sharp where the normals of its two faces differ by more than ``angle``
-    degrees (convex or concave); boundary edges of an open mesh and edges shared by more
-    than two faces are not sampled. Vertices are merged where bit-identical first, so an
+    degrees (convex or concave). Faces that traverse a shared edge in the same direction
+    (an inconsistently oriented mesh) have one normal reversed for the comparison.
+    Boundary edges of an open mesh, edges shared by more than two faces and edges of
+    zero-area faces are not sampled. Vertices are merged where bit-identical first, so an
     unwelded mesh (an STL) has the same edges as a welded one. The ends of the edges (the
     mesh's corners) appear once.
 
@@ -369,18 +372,32 @@ def sharp_edge_points(mesh: TriangleMesh, spacing: float, angle: float = 30.0) -
     if not 0.0 < angle < 180.0:
         raise ValueError(f"angle must be in (0, 180) degrees, got {angle}")
     vertices, inverse = np.unique(mesh.vertices, axis=0, return_inverse=True)
-    faces = inverse.reshape(-1)[mesh.faces]
-    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])]
+    welded = TriangleMesh(vertices, inverse.reshape(-1)[mesh.faces], mesh.source).cleaned()
+    vertices, faces = welded.vertices, welded.faces
     if not len(faces):
         return np.zeros((0, 3))
     normal, _, _, across, _ = pseudo_normals(vertices, faces)
-    tail, head = faces, np.roll(faces, -1, axis=1)  # edge e of a face: corner e -> e + 1
-    cos_between = np.einsum("fj,fej->fe", normal, across)
-    # Each manifold edge is seen from both faces; the half with tail < head stands for it.
-    # A boundary edge has its own face "across" (cos 1) and so is never sharp.
-    sharp = (cos_between < np.cos(np.radians(angle))) & (tail < head)
+    tail, head = faces.ravel(), np.roll(faces, -1, axis=1).ravel()  # edge e: corner e -> e + 1
+    n = np.int64(len(vertices))
+    undirected = np.minimum(tail, head) * n + np.maximum(tail, head)
+    _, first, inverse, count = np.unique(undirected, return_index=True, return_inverse=True, return_counts=True)
+    # Only edges of exactly two faces are compared (pseudo_normals gives the others their
+    # own face "across"). Two faces that traverse their edge the same way (an
+    # inconsistently oriented pair) have opposite normals for the same shape.
+    manifold = count[inverse] == 2
+    consistent = np.isin(head * n + tail, tail * n + head)
+    own, other = np.repeat(normal, 3, axis=0), across.reshape(-1, 3)
+    cos_between = np.einsum("ij,ij->i", own, other) * np.where(consistent, 1.0, -1.0)
+    # A zero-area face has a zero normal: no evidence of an edge.
+    defined = (np.einsum("ij,ij->i", own, own) > 0.5) & (np.einsum("ij,ij->i", other, other) > 0.5)
+    sharp_edge = manifold & defined & (cos_between < np.cos(np.radians(angle)))
+    # One half-edge per undirected edge (the first of its two).
+    sharp = first[sharp_edge[first]]
     a, b = vertices[tail[sharp]], vertices[head[sharp]]
-    segments = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / spacing).astype(np.int64))
+    # The 1e-12 keeps an exact multiple of the spacing (0.07 / 0.01 = 7.000000000000001)
+    # from getting an extra segment.
+    ratio = np.linalg.norm(b - a, axis=1) / spacing
+    segments = np.maximum(1, np.ceil(ratio * (1.0 - 1e-12)).astype(np.int64))
     per_edge = segments + 1
     edge = np.repeat(np.arange(len(a)), per_edge)
     step = np.arange(per_edge.sum()) - np.repeat(np.cumsum(per_edge) - per_edge, per_edge)
