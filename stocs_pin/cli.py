@@ -33,8 +33,6 @@ def _geometry(args) -> int:
     print(f"bounds        {np.round(lo, 4).tolist()} .. {np.round(hi, 4).tolist()} m")
     print(f"surface       {mesh.area:.5f} m^2, {cloud.shape[0]} points at {args.resolution * 1e3:g} mm "
           f"({t_sample * 1e3:.0f} ms)")
-    if not 0.0 < args.sharp_edge_angle < 180.0:
-        raise ValueError(f"--sharp-edge-angle must be in (0, 180) deg, got {args.sharp_edge_angle:g}")
     edges = sharp_edge_points(mesh, args.resolution, args.sharp_edge_angle)
     print(f"sharp edges   {len(edges)} points on the edges turning by more than {args.sharp_edge_angle:g} deg "
           f"(what a task's sharp_edges = true adds)")
@@ -334,6 +332,17 @@ def _positive(kind):
     return parse
 
 
+def _angle_below_180(text: str) -> float:
+    """argparse type: an angle in (0, 180) degrees."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of degrees, got {text!r}") from None
+    if not 0.0 < value < 180.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 180) deg, got {text}")
+    return value
+
+
 def _nonnegative_int(text: str) -> int:
     try:
         value = int(text)
@@ -417,8 +426,9 @@ def build_parser() -> argparse.ArgumentParser:
     geo.add_argument("--resolution", type=float, default=0.005, help="point spacing in m (default 0.005)")
     geo.add_argument("--mass", type=float, default=0.1, help="mass in kg (default 0.1)")
     geo.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
-    geo.add_argument("--sharp-edge-angle", type=float, default=30.0, metavar="DEG",
-                     help="dihedral angle above which an edge is sharp, deg (default 30)")
+    geo.add_argument("--sharp-edge-angle", type=_angle_below_180, default=30.0, metavar="DEG",
+                     help="an edge is sharp where its faces' normals turn by more than this, deg "
+                          "(default 30)")
     geo.set_defaults(func=_geometry)
     return parser
 

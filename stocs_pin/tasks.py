@@ -24,7 +24,8 @@ Schema (SI units: m, kg, s, N, rad; all paths relative to the task file)
     seed = 0                           # mesh only: sampling seed (int >= 0); default 0
     sharp_edges = false                # mesh only: also points along the sharp edges, at most
                                        # `resolution` apart, corners included; default false
-    sharp_edge_angle = 30.0            # mesh only: an edge is sharp above this dihedral, deg
+    sharp_edge_angle = 30.0            # mesh only: an edge is sharp where its faces' normals
+                                       # turn by more than this, deg, in (0, 180); default 30
     mass = 0.1                         # required, kg, > 0
     # com = [x, y, z]                  # optional; from the mesh (uniform density) if absent
     # inertia = [[..], [..], [..]]     # optional, about the com, kg m^2; from the mesh if absent
@@ -519,14 +520,15 @@ def _read_object(reader: _Reader, base: Path, seed_override: int | None = None):
             mesh = load_mesh(path, scale=scale)
         except MeshError as exc:
             reader.key_error("mesh", f"cannot be loaded: {exc}")
-        points = sample_surface(mesh, resolution, seed=seed, method=sampling)
-        sharp_angle = reader.number("sharp_edge_angle", 30.0, positive=True, unit="deg")
-        if not sharp_angle < 180.0:
-            reader.key_error("sharp_edge_angle", f"must be below 180 deg, got {sharp_angle:g}")
-        if reader.boolean("sharp_edges", False):
-            points = np.concatenate([points, sharp_edge_points(mesh, resolution, sharp_angle)])
-        elif reader.has("sharp_edge_angle"):
+        sharp_edges = reader.boolean("sharp_edges", False)
+        if reader.has("sharp_edge_angle") and not sharp_edges:
             reader.key_error("sharp_edge_angle", "applies only with sharp_edges = true")
+        sharp_angle = reader.number("sharp_edge_angle", 30.0, unit="deg")
+        if not 0.0 < sharp_angle < 180.0:
+            reader.key_error("sharp_edge_angle", f"must be in (0, 180) deg, got {sharp_angle:g}")
+        points = sample_surface(mesh, resolution, seed=seed, method=sampling)
+        if sharp_edges:
+            points = np.concatenate([points, sharp_edge_points(mesh, resolution, sharp_angle)])
         if com is None or inertia is None:
             try:
                 props = mass_properties(mesh, mass=mass)
