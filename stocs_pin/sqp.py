@@ -438,29 +438,27 @@ def pairs_within(mpcc: InnerMPCC, it: Iterate, eps: float, tolerance: float) -> 
     return bool(np.all(z[a] * z[b] <= (eps + tolerance) * Complementarity.pair_scale(mpcc)))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class _QPLayout:
-    """What the QP step needs to know of an MPCC's structure (derived from it, never
-    changed): the time step of each variable, the rows of ``[C; A]`` ordered last within
-    their step (the balance rows: the inequality rows come first, then one bound row per
-    variable, then the equalities), and the variables each fixed by one equality row (the
-    slacks, eliminated before proxsuite)."""
+    """What the QP step needs to know of an MPCC's structure (derived from it, read-only):
+    the time step of each variable, the rows of ``[C; A]`` ordered last within their step
+    (the balance rows: the inequality rows come first, then one bound row per variable,
+    then the equalities), the variables each fixed by one equality row (the slacks,
+    eliminated before proxsuite), and ``key``, a digest of the three for caches."""
 
     column_steps: np.ndarray
     hub_rows: np.ndarray
     defined: np.ndarray
+    key: tuple[int, int, int]
 
     @classmethod
     def of(cls, mpcc: InnerMPCC) -> _QPLayout:
         n = mpcc.layout.size
-        return cls(np.searchsorted(mpcc.layout.step_base, np.arange(n), side="right") - 1,
-                   mpcc.rows.n_in + n + mpcc.rows["balance"].indices, mpcc.slack_mask())
-
-    @property
-    def key(self) -> tuple[int, int, int]:
-        """Hashes of the structure that a cached row order depends on."""
-        return (hash(self.column_steps.tobytes()), hash(self.hub_rows.tobytes()),
-                hash(self.defined.tobytes()))
+        arrays = (np.searchsorted(mpcc.layout.step_base, np.arange(n), side="right") - 1,
+                  mpcc.rows.n_in + n + mpcc.rows["balance"].indices, mpcc.slack_mask())
+        for a in arrays:
+            a.setflags(write=False)
+        return cls(*arrays, tuple(hash(a.tobytes()) for a in arrays))
 
 
 class SQPSolver:

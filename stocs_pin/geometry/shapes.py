@@ -165,11 +165,12 @@ def slanted_box(extents=(0.05, 0.05, 0.05), lean: float = 15.0) -> TriangleMesh:
     below the origin at z = -extents[2] / 2."""
     if not 0.0 <= lean < 90.0:
         raise ValueError(f"lean must be in [0, 90) degrees, got {lean}")
-    mesh = box(extents)
-    v = mesh.vertices.copy()
-    shift = float(np.asarray(extents, dtype=np.float64).reshape(3)[2]) * np.tan(np.radians(lean))
-    if not shift < float(np.asarray(extents, dtype=np.float64).reshape(3)[1]):
+    size = np.asarray(extents, dtype=np.float64).reshape(3)
+    shift = size[2] * np.tan(np.radians(lean))
+    if not shift < size[1]:
         raise ValueError(f"lean {lean} deg moves the top +y edge past the -y side (extents {extents})")
+    mesh = box(size)
+    v = mesh.vertices.copy()
     v[(v[:, 1] > 0) & (v[:, 2] > 0), 1] -= shift
     return TriangleMesh(v, mesh.faces, source="slanted_box")
 
