@@ -237,10 +237,11 @@ def test_box_wall_slide_leans_on_the_wall(solved):
         assert wall[0] < 0.0 and forces[on_floor].sum(axis=0)[0] < 0.0, f"step {t}: friction along the slide"
 
 
-def test_area_samples_of_the_slanted_block_never_touch_floor_and_wall_at_once():
-    """Why edge_wall_slide asks for sharp_edges: at the start pose no area sample lies
-    within 0.1 mm of both the floor and the wall, while the edge samples of the bottom
-    +y edge lie on both."""
+def test_the_seed_0_area_samples_of_the_slanted_block_do_not_touch_floor_and_wall_at_once():
+    """Why edge_wall_slide asks for sharp_edges: at the start pose none of the file's area
+    samples (seed 0) lies within 0.1 mm of both the floor and the wall, while the edge
+    samples of the bottom +y edge lie on both. (Other seeds may put a sample that close:
+    a third of 200 did; bench_parts shows the plan failing without edge points.)"""
     task = load_builtin("edge_wall_slide")
     X = task.problem.start
     n_surface = sample_count(task.mesh, 0.005)
@@ -254,8 +255,8 @@ def test_area_samples_of_the_slanted_block_never_touch_floor_and_wall_at_once():
 @pytest.mark.parametrize("solved", ["edge_wall_slide"], indirect=True)
 def test_edge_wall_slide_pushes_on_floor_and_wall_from_the_same_points(solved):
     """The slanted block touches the wall only along its bottom +y edge, so the wall's load
-    (at least 10 % of the weight at every moving step; the box_wall_slide argument gives
-    0.70 N) goes through points in the crease; and at every step some of those points are
+    (at least 0.70 N at every moving step, by the box_wall_slide argument in the task
+    file) goes through points in the crease; and at every step some of those points are
     loaded by the floor as well: one point, two contacts (one per convex part of the
     mesh), both carrying, the wall's share through them at least 10 % of the weight."""
     task, _, result = solved
@@ -273,7 +274,7 @@ def test_edge_wall_slide_pushes_on_floor_and_wall_from_the_same_points(solved):
         parts = result.contact_parts[t][np.linalg.norm(result.contact_forces[t], axis=1)
                                         > 0.01 * weight]
         on_wall = np.isin(parts, wall_parts)
-        assert -forces[on_wall, 1].sum() >= 0.1 * weight, f"step {t}: the wall carries too little"
+        assert -forces[on_wall, 1].sum() >= 0.70, f"step {t}: the wall carries {-forces[on_wall, 1].sum():.3f} N"
         crease = world[on_wall]
         assert np.all(crease[:, 1] > 0.6 - 1e-4) and np.all(crease[:, 2] < 1e-4), crease
         assert np.all(forces[on_wall, 1] < 0.0), f"step {t}: a wall force pulls"
