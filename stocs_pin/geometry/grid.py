@@ -98,14 +98,21 @@ __all__ = [
 ]
 
 #: Bump whenever baking changes the values it produces: old cache entries are then ignored.
-BAKE_VERSION = 1
+#: 2: pieces of 2 cells (below): the same values within the exact band, propagated values
+#: beyond it up to 0.23 mm apart at a few hundred nodes.
+BAKE_VERSION = 2
 
 #: Pairs (node, triangle) processed per chunk while baking (bounds the memory to ~1 GB).
 _CHUNK_PAIRS = 1 << 22
 #: Points per chunk when evaluating a grid (keeps the temporaries in the L2 cache).
 _EVAL_CHUNK = 16384
 #: Triangles are split into pieces of at most this radius (in cells) for the k-d tree.
-_PIECE_RADIUS_CELLS = 1.0
+#: Fewer, larger pieces make the k-d tree smaller and its queries cheaper; the band stays
+#: exact (its candidate bound accounts for the radius). Bakes at 5 mm, 2 against 1 cell,
+#: alone on this machine: wall.obj 21.4 against 30.9 s, corner.obj 23.2 / 30.5, step.obj
+#: 16.4 / 20.8, curve.obj 25.5 / 30.1, bowl.obj 40.8 / 42.7, the paper's sofa 22.5 / 26.5
+#: and fractal 40.6 / 39.7 s; 4 cells gave wall.obj no more (21.6 s).
+_PIECE_RADIUS_CELLS = 2.0
 #: Nearest piece centres tried for band nodes not certified by the first 8.
 _K_RETRY = 32
 
