@@ -271,3 +271,21 @@ def test_live_scene_reaches_the_meshcat_server(box_push):
     finally:
         scene.close()
     assert scene.window.live.server_proc.poll() is not None
+
+
+def test_meshes_are_drawn_faceted_so_creases_and_edges_shade():
+    """Meshes (the object's here; environment meshes go through the same helper) reach the viewer with three vertices of their own
+    per face (three.js then shades each face with its normal; shared vertices would blend a
+    floor and a wall into one smooth surface), at the mesh's own corners."""
+    from stocs_pin.geometry import shapes
+
+    box = shapes.box((0.05, 0.05, 0.05))
+    scene = Scene(n_steps=1, seconds_per_step=0.1)
+    scene.add_object([pin.SE3.Identity()], mesh=box)
+    geometry = umsgpack.unpackb(_node(scene, "object", "mesh").object)["object"]["geometries"][0]
+    # Typed arrays travel as msgpack extensions (their bytes in .data).
+    position = np.frombuffer(geometry["data"]["attributes"]["position"]["array"].data, dtype=np.float32)
+    position = position.reshape(-1, 3)
+    index = np.frombuffer(geometry["data"]["index"]["array"].data, dtype=np.uint32)
+    assert len(position) == 3 * box.n_faces and np.array_equal(np.sort(index), np.arange(3 * box.n_faces))
+    np.testing.assert_allclose(position[index].reshape(-1, 3, 3), box.triangles, atol=1e-7)

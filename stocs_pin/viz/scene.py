@@ -274,7 +274,7 @@ class Scene:
             node = self.root["environment"][f"part_{i}"]
             sdf = part.sdf
             if part.mesh is not None:
-                node.set_object(g.TriangularMeshGeometry(part.mesh.vertices, part.mesh.faces), material)
+                node.set_object(_faceted(part.mesh), material)
             elif isinstance(sdf, HalfSpace):
                 self._slab(node, sdf, around, style.slab_thickness, material)
             elif isinstance(sdf, Box):
@@ -334,7 +334,7 @@ class Scene:
         if mesh is not None:
             material = g.MeshLambertMaterial(color=OBJECT_COLOR, opacity=style.object_opacity,
                                              transparent=style.object_opacity < 1)
-            node["mesh"].set_object(g.TriangularMeshGeometry(mesh.vertices, mesh.faces), material)
+            node["mesh"].set_object(_faceted(mesh), material)
         elif points is not None:
             cloud = np.asarray(points, dtype=np.float32)
             node["mesh"].set_object(g.Points(_colored_points(cloud, OBJECT_COLOR),
@@ -563,6 +563,17 @@ def _viewer_root() -> Path:
     import meshcat
 
     return Path(meshcat.__file__).resolve().parent / "viewer" / "dist"
+
+
+def _faceted(mesh):
+    """A meshcat mesh in which every face has its own three vertices, so that three.js
+    shades each face with its own normal. With shared vertices it averages the normals of
+    the faces about each vertex: a floor and a wall meeting at a crease then shade as one
+    smooth surface, and the crease (or a box's edge) is not seen."""
+    import meshcat.geometry as g
+
+    corners = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)].reshape(-1, 3)
+    return g.TriangularMeshGeometry(corners, np.arange(len(corners)).reshape(-1, 3))
 
 
 def _colored_points(points: np.ndarray, color: int):
