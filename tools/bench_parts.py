@@ -63,10 +63,16 @@ def decomposition_rows(names, threshold):
               f"{len(np.unique(labels)):7d} {1e3 * bulge:14.3f}")
 
 
+def _task_text(task_path: Path) -> str:
+    """A built-in task file's text with its relative paths (``"../"``) made absolute, so
+    that a variant written elsewhere loads the same meshes."""
+    return task_path.read_text().replace('"../', f'"{task_path.parent.parent}/')
+
+
 def convex_variant(task_path: Path, out: Path, threshold: float) -> Path:
     """The task file with ``parts = "convex"`` added to its mesh environment and paths made
     absolute (written to ``out``)."""
-    text = task_path.read_text().replace('"../', f'"{task_path.parent.parent}/')
+    text = _task_text(task_path)
     lines = text.splitlines()
     idx = [i for i, line in enumerate(lines) if line.strip().startswith("mesh =")
            and 'environments' in line]
@@ -80,7 +86,7 @@ def convex_variant(task_path: Path, out: Path, threshold: float) -> Path:
 def settings_variant(task_path: Path, out: Path, parts: str, sharp_edges: bool) -> Path:
     """The task file (which must say ``parts = "convex"`` and ``sharp_edges = true``) with
     those two settings replaced, paths made absolute (written to ``out``)."""
-    text = task_path.read_text().replace('"../', f'"{task_path.parent.parent}/')
+    text = _task_text(task_path)
     for line in ('parts = "convex"', "sharp_edges = true"):
         if text.count(f"\n{line}") != 1:
             raise SystemExit(f"{task_path.name}: expected one line '{line}'")
