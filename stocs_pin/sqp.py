@@ -604,7 +604,8 @@ class SQPSolver:
         opts = self.options
         budget = opts.max_iterations if max_iterations is None else int(max_iterations)
         schedule = opts.scholtes.schedule(eps_start)
-        run = _Run(budget=budget, interrupt=interrupt, shorten=shorten_interrupted, start_elastic=start_elastic)
+        run = _Run(budget=budget, qp_layout=_QPLayout.of(mpcc), interrupt=interrupt, shorten=shorten_interrupted,
+                   start_elastic=start_elastic)
         t_start = time.perf_counter()
         it = iterate.copy()
         ws = mpcc.new_workspace() if workspace is None else workspace
@@ -860,7 +861,7 @@ class SQPSolver:
         # trades support force for a slow "sinking" velocity in the m v / dt term.
         weights[mpcc.motion_mask()] *= opts.motion_weight
         n = mpcc.layout.size
-        qp_layout = _QPLayout.of(mpcc)
+        qp_layout = run.qp_layout
         used_here = 0
         go_elastic = elastic and run.start_elastic and run.used == 0
         merits: list[float] = []  # l1 merit before each QP of this stage
@@ -1155,6 +1156,7 @@ class _Run:
     """Counters shared by the stages of one solve."""
 
     budget: int
+    qp_layout: _QPLayout  # of the solve's MPCC (every stage and polishing round shares it)
     interrupt: Callable | None = None
     shorten: bool = True
     start_elastic: bool = False

@@ -413,7 +413,7 @@ def test_a_final_stage_past_its_budget_finishes_only_while_it_converges_fast():
     from stocs_pin.sqp import FINISH_EXTRA, FINISH_RATE, FINISH_WINDOW, _Run
 
     fast = [1e-3 * 0.3**k for k in range(FINISH_WINDOW + 1)]
-    at_budget = _Run(budget=20, used=20)
+    at_budget = _Run(budget=20, qp_layout=None, used=20)  # _finishing reads the counts only
     assert SQPSolver._finishing(fast, at_budget)
     # Too few QPs in the stage to judge its rate, one QP cutting less than FINISH_RATE, or
     # the extra QPs used up: the budget holds.
@@ -421,4 +421,4 @@ def test_a_final_stage_past_its_budget_finishes_only_while_it_converges_fast():
     slow = list(fast)
     slow[-1] = slow[-2] * (FINISH_RATE + 0.01)
     assert not SQPSolver._finishing(slow, at_budget)
-    assert not SQPSolver._finishing(fast, _Run(budget=20, used=20 + FINISH_EXTRA))
+    assert not SQPSolver._finishing(fast, _Run(budget=20, qp_layout=None, used=20 + FINISH_EXTRA))
