@@ -511,6 +511,55 @@ class SQPSolver:
             self._orders[key] = _step_grouped_order(B, steps, hubs)
         return self._orders[key]
 
+    def _qp_rows(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float):
+        """The scaled rows of the QP linearised at ``it``: ``A d = b`` and ``l <= C d <= u``,
+        where the last ``n`` rows of ``C`` are the step bounds (trust region, variable
+        bounds, start / goal)."""
+        opts = self.options
+        ceq, Jeq, cin, Jin, lo, hi = mpcc.linearize(ws, it, eps)
+        es, ins = mpcc.row_scales(ws)
+        dlo, dhi = mpcc.step_bounds(ws, it, opts.max_translation_step, opts.max_rotation_step)
+        A = (sp.diags(es) @ Jeq).tocsc()
+        b = -es * ceq
+        C = sp.vstack([sp.diags(ins) @ Jin, sp.identity(mpcc.layout.size)]).tocsc()
+        l_all = np.concatenate([np.where(lo <= -INF, -INF, ins * (lo - cin)), dlo])
+        u_all = np.concatenate([np.where(hi >= INF, INF, ins * (hi - cin)), dhi])
+        return A, b, C, l_all, u_all
+
+    def infeasibility_certificate(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float) -> dict:
+        """Which rows must give for one step from ``it`` at relaxation ``eps``: the l1
+        phase-1 LP of the linearisation (minimise the sum of the elastic variables on the
+        equality and complementarity rows, as :func:`_elastic` but with an l1 cost, whose
+        solutions are sparse). Returns the elastic sum per kind of row, scaled as the rows
+        are: ``"distance"`` (the pairs ``(lam_n, s_phi)``), ``"friction"`` (the sliding
+        pairs ``(lam_f, s_slip)`` and ``(gamma, s_cone)``), ``"equality"``; all 0 when the
+        linearisation is consistent. Empty when the LP fails."""
+        mpcc.refresh_frames(ws, it)
+        A, b, C, l, u = self._qp_rows(mpcc, ws, it, eps)
+        n, n_eq, n_in = A.shape[1], A.shape[0], C.shape[0]
+        comp = mpcc.rows.complementarity_rows
+        n_c = len(comp)
+        # Variables [d, e+ (n_eq), e- (n_eq), e_c (n_c)]: A d + e+ - e- = b, C_c d - e_c <= u_c.
+        eye = sp.identity(n_eq, format="csr")
+        A_eq = sp.hstack([A, eye, -eye, sp.csr_matrix((n_eq, n_c))]).tocsr()
+        pick = sp.csr_matrix((-np.ones(n_c), (comp, np.arange(n_c))), shape=(n_in, n_c))
+        C_x = sp.hstack([C, sp.csr_matrix((n_in, 2 * n_eq)), pick]).tocsr()
+        upper, lower = u < INF, l > -INF
+        res = linprog(np.concatenate([np.zeros(n), np.ones(2 * n_eq + n_c)]),
+                      A_ub=sp.vstack([C_x[upper], -C_x[lower]]).tocsr(), b_ub=np.concatenate([u[upper], -l[lower]]),
+                      A_eq=A_eq, b_eq=b, bounds=[(None, None)] * n + [(0, None)] * (2 * n_eq + n_c), method="highs")
+        if res.status != 0:
+            return {}
+        x = np.asarray(res.x)
+        e_c = x[n + 2 * n_eq:]
+        L = mpcc.layout
+        a, _ = mpcc.complementarity_pairs()
+        distance = np.zeros(L.size, dtype=bool)
+        if L.n_points:
+            distance[L.point(L.LAM_N)] = True
+        return {"distance": float(e_c[distance[a]].sum()), "friction": float(e_c[~distance[a]].sum()),
+                "equality": float(x[n:n + 2 * n_eq].sum())}
+
     def _solve_qp(self, layout: _QPLayout, H, A, b, C, l, u, last_resort: bool = False):
         """Solve ``min 1/2 x'Hx s.t. Ax = b, l <= Cx <= u`` (``H`` diagonal); returns
         ``(result, seconds, solved)`` with ``result.x`` the step and ``result.info``
@@ -893,14 +942,7 @@ class SQPSolver:
                 return Status.INFEASIBLE, (f"stalled: {w} QPs reduced the violation by less than "
                                            f"{TIGHTENING_DECREASE:.0%}"), it
             t0 = time.perf_counter()
-            ceq, Jeq, cin, Jin, lo, hi = mpcc.linearize(ws, it, eps)
-            es, ins = mpcc.row_scales(ws)
-            dlo, dhi = mpcc.step_bounds(ws, it, opts.max_translation_step, opts.max_rotation_step)
-            A = (sp.diags(es) @ Jeq).tocsc()
-            b = -es * ceq
-            C = sp.vstack([sp.diags(ins) @ Jin, sp.identity(n)]).tocsc()
-            l_all = np.concatenate([np.where(lo <= -INF, -INF, ins * (lo - cin)), dlo])
-            u_all = np.concatenate([np.where(hi >= INF, INF, ins * (hi - cin)), dhi])
+            A, b, C, l_all, u_all = self._qp_rows(mpcc, ws, it, eps)
             timings.assembly += time.perf_counter() - t0
             if not (np.all(np.isfinite(A.data)) and np.all(np.isfinite(C.data)) and np.all(np.isfinite(b))):
                 return Status.NUMERICAL_FAILURE, "non-finite Jacobian", it

@@ -6,13 +6,14 @@ the environment's distances), never read from the solver's residuals.
 
 import numpy as np
 import pinocchio as pin
+import proxsuite
 import pytest
 
 from stocs_pin.constraints import Complementarity
 from stocs_pin.geometry.sdf import HalfSpace
 from stocs_pin.mpcc import INF, InnerMPCC
 from stocs_pin.problem import Bounds, RigidObject, RobotContact, TrajectoryProblem
-from stocs_pin.sqp import SHED_LOAD, ScholtesOptions, SQPOptions, SQPSolver, Status, pairs_within
+from stocs_pin.sqp import SHED_LOAD, ScholtesOptions, SQPOptions, SQPSolver, Status, _elastic, pairs_within
 from stocs_pin.stocs import solve, stocs_options_for
 from stocs_pin.tasks import load_builtin
 from stocs_pin.verify import LOADED_GAP_TOLERANCE, Tolerances
@@ -368,3 +369,32 @@ def test_a_failed_tightening_stage_keeps_the_looser_solution(monkeypatch):
     assert "converged at eps 1e-04, not at eps 1e-06" in res.message
     # Its pairs meet the 1e-4 rows, not the 1e-6 ones it was asked for.
     assert pairs_within(mpcc, res.iterate, 1e-4, SQPOptions().scholtes.stage_tolerance)
+
+
+def test_the_certificate_of_a_consistent_linearisation_is_zero(push):
+    """At a converged iterate the linearisation at its own eps is consistent: the l1
+    phase-1 LP needs no elastic variable. Where it needs some, no more than the l1 norm
+    of any other elastic solution (here: the quadratic-penalty elastic QP's)."""
+    pb, mpcc, res = push
+    assert res.converged
+    solver = SQPSolver(SQPOptions())
+    ws = mpcc.new_workspace()
+    cert = solver.infeasibility_certificate(mpcc, ws, res.iterate, res.eps)
+    assert set(cert) == {"distance", "friction", "equality"}
+    assert max(cert.values()) < 1e-9, cert
+    # Lifted 6 cm with its forces on, beyond the 5 cm trust region: no step closes the
+    # gaps, the robot (pushing along y) cannot carry the weight alone, so the distance
+    # products must give, and only they.
+    lifted = res.iterate.copy()
+    lifted.positions[1:-1, 2] += 0.06
+    tight = solver.infeasibility_certificate(mpcc, ws, lifted, 1e-6)
+    assert tight["distance"] > 1e-3 and tight["friction"] == 0.0 and tight["equality"] < 1e-9, tight
+    A, b, C, l, u = solver._qp_rows(mpcc, ws, lifted, 1e-6)
+    n = mpcc.layout.size
+    H, A_el, C_el = _elastic(np.ones(n), A, C, mpcc.rows.complementarity_rows, 1e6)
+    qp = proxsuite.proxqp.sparse.QP(H.shape[0], A_el.shape[0], C_el.shape[0])
+    qp.settings.eps_abs = 1e-10
+    qp.init(H, np.zeros(H.shape[0]), A_el, b, C_el, l, u)
+    qp.solve()
+    e = np.asarray(qp.results.x)[n:]
+    assert sum(tight.values()) <= np.abs(e).sum() * (1 + 1e-6) + 1e-9
