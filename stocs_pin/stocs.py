@@ -43,7 +43,7 @@ from .oracle import ClosestPoints, OracleOptions, select, support_points
 from .problem import TrajectoryProblem
 from .provenance import Provenance
 from .sqp import IterationLog, SQPOptions, SQPSolver, Status, residuals
-from .verify import LOADED_GAP_TOLERANCE
+from .verify import LOADED_FORCE_FRACTION, LOADED_GAP_TOLERANCE
 
 log = logging.getLogger(__name__)
 
@@ -118,6 +118,23 @@ class StocsOptions:
             (its solution), skipping the load-shedding restart of the tighter stage (the
             stopped stage's own progress is not kept). box_ledge seed 5 succeeds so, in 2
             outer iterations. False ends the loop there, as the paper's. Default True.
+        tight_restart: when the loop would end with an inner solve that stopped relaxed
+            because its tighter stage failed from the looser stage's solution (not for
+            want of QPs), the homotopy is started again, once, at that tighter stage, from
+            the interpolated poses (as the first inner solve), with the index sets kept;
+            every later inner solve starts there too. Only if the relaxed plan touches
+            where it pushes (no force above 1 % of the weight across more than
+            ``penetration_tolerance``) and the l1 infeasibility certificate of its
+            linearisation at the tighter stage
+            (:meth:`~stocs_pin.sqp.SQPSolver.infeasibility_certificate`, recorded in
+            :attr:`OuterIterationLog.tightening_certificate`) lies mostly in the sliding
+            pairs: the loose first stage (1e-2) lets friction act along slips of up to the
+            object's size per step, and the plan slid where it must roll or stick. On
+            plane_drug the bottle's rim slid 2 mm per step; from 1e-4 it rolls, in true
+            contact. Only a solve that would otherwise fail is restarted, so every plan
+            that succeeds without it is unchanged (README: the measurement on all 30
+            tasks and on other cloud seeds). False ends the loop there, as the paper's.
+            Default True.
         time_limit: wall-clock budget of the loop, s, or None (no limit, the default). It
             is checked after every accepted SQP step (through the SQP ``interrupt`` hook)
             and after every outer iteration; a solve that reaches it stops with status
@@ -138,6 +155,7 @@ class StocsOptions:
     mesh_refinement: float = 1e-3
     deep_candidates: bool = True
     resume_relaxed: bool = True
+    tight_restart: bool = True
     time_limit: float | None = None
     verbose: bool = False
 
@@ -179,6 +197,10 @@ class OuterIterationLog:
     time: float
     qps: list[IterationLog] = field(default_factory=list)
     """The inner SQP's iterations, one per QP (residuals before each step), format /2 on."""
+    tightening_certificate: dict | None = None
+    """For an inner solve that ended relaxed, considered for the tight restart
+    (``StocsOptions.tight_restart``): which pairs kept it from tightening
+    (:meth:`stocs_pin.sqp.SQPSolver.infeasibility_certificate`), else None."""
 
 
 @dataclass
@@ -414,6 +436,7 @@ def solve(
     logs: list[OuterIterationLog] = []
     status, message, success = Status.ITERATION_LIMIT, "outer iteration limit reached", False
     sqp_res, timed_out, resumable = None, None, False
+    restart_eps, restarted_at = None, 0  # tight restart: where the homotopies start, and when
     # Where the environment's gradient is reliable at any depth (the half-space), a sinking
     # step itself is handed back: its deepest points are the most telling. Elsewhere it is
     # shortened to stay within the limit, so that no cloud point is carried past a medial
@@ -438,7 +461,9 @@ def solve(
         history.append([i.copy() for i in index_sets])
         budget = opts.inner_iterations + opts.inner_iterations_growth * (k - 1)
         interrupt = None
-        if np.isfinite(opts.exchange_penetration) and (grew or k == 1):
+        # The first inner solve of the loop, or of a tight restart, starts from scratch.
+        fresh = k == 1 or k == restarted_at
+        if np.isfinite(opts.exchange_penetration) and (grew or fresh):
             start_depth = closest.deepest_penetration(it.rotations, it.positions)
             # A shortened step cannot free the index points: the held rule needs full steps.
             interrupt = sinking_test(closest, mpcc, opts.exchange_penetration, start_depth,
@@ -446,14 +471,14 @@ def solve(
         # Fresh points that penetrate cannot be pushed out while the old active contacts
         # stay closed (the linearised complementarity pins them): that first plain QP
         # is infeasible, and proving it costs proxsuite its iteration cap.
-        start_elastic = bool(grew and k > 1 and mpcc.index_penetration(it) > 0.0)
+        start_elastic = bool(grew and not fresh and mpcc.index_penetration(it) > 0.0)
         interrupt = _with_deadline(interrupt, t_start, opts.time_limit)
         # A relaxed solve that the budget stopped resumes at the relaxation it reached, unless
         # the oracle changed the problem (then the homotopy starts again).
         resume = not grew and resumable
         sqp_res = solver.solve(mpcc, it, workspace=ws, max_iterations=budget, interrupt=interrupt,
                                shorten_interrupted=shorten_sinking, start_elastic=start_elastic,
-                               eps_start=sqp_res.eps if resume else None)
+                               eps_start=sqp_res.eps if resume else restart_eps)
         if sqp_res.status is Status.NUMERICAL_FAILURE:
             status, message = sqp_res.status, f"inner solve failed: {sqp_res.message}"
             break
@@ -478,6 +503,16 @@ def solve(
         ended = sqp_res.ended_near_solution or (sqp_res.status is Status.RELAXED and not resumable)
         if ended and penetration <= opts.penetration_tolerance:
             added = refine.deepest(it) if refine is not None else {}
+            tighter = None
+            if not added and restart_eps is None:
+                tighter, logs[-1].tightening_certificate = _tighter_start(opts, solver, mpcc, ws, sqp_res)
+            if tighter is not None:
+                restart_eps, restarted_at = tighter, k + 1
+                it, ws = _fresh_start(problem, cloud, mpcc, n_parts)
+                if opts.verbose:
+                    log.info("      relaxed at eps %.0e: the homotopy starts again at %.0e from the "
+                             "interpolated poses", sqp_res.eps, restart_eps)
+                continue
             if not added:
                 # A stalled inner solve (within 10x the SQP tolerance) or one that stopped at
                 # a looser relaxation keeps its own status; it is a success only if the
@@ -497,7 +532,7 @@ def solve(
         if opts.time_limit is not None and time.perf_counter() - t_start > opts.time_limit:
             timed_out = f"time limit of {opts.time_limit:g} s reached after {k} outer iterations"
             break
-        if not grew and k > 1:
+        if not grew and not fresh:
             if ended:
                 status, message = Status.INFEASIBLE, (
                     f"stalled: whole-cloud penetration {penetration:.2e} m but the oracle found no new point")
@@ -653,6 +688,40 @@ def sinking_test(closest: ClosestPoints, mpcc: InnerMPCC, limit: float, start_de
         return f"the index points are out but a cloud point is still {depth:.3g} m deep"
 
     return interrupt
+
+
+def _fresh_start(problem: TrajectoryProblem, cloud: np.ndarray, mpcc: InnerMPCC, n_parts: int):
+    """The iterate (and workspace) of ``mpcc`` that the loop's first inner solve starts from:
+    the interpolated poses, with each step's weight shared by its index points."""
+    empty = _inner_problem(problem, cloud, [np.zeros(0, dtype=np.int64)] * problem.n_steps, n_parts)
+    empty_ws = empty.new_workspace()
+    return mpcc.transfer(empty, empty_ws, empty.initial_iterate(empty_ws))
+
+
+def _tighter_start(opts: StocsOptions, solver: SQPSolver, mpcc: InnerMPCC, ws, sqp_res):
+    """``(eps, certificate)``: the relaxation a tight restart starts at
+    (``StocsOptions.tight_restart``), the stage after the one a relaxed inner solve reached,
+    or None when the rule does not apply; and the certificate it was decided on, if any."""
+    if not opts.tight_restart or sqp_res.status is not Status.RELAXED or sqp_res.out_of_budget:
+        return None, None
+    schedule = opts.sqp.scholtes.schedule(sqp_res.eps)
+    if len(schedule) < 2:
+        return None, None
+    # Only a plan that touches where it pushes, within the penetration tolerance: then which
+    # points carry the load is right and what failed is the friction law. Forces across
+    # centimetres (fractal_koala: 32 mm) are a wrong contact mode, and a restart from the
+    # interpolated poses there ran into the bench's 300 s instead of failing in 18 s.
+    L, z = mpcc.layout, sqp_res.iterate.values
+    loaded = z[L.point(L.LAM_N)] > LOADED_FORCE_FRACTION * mpcc.force_scale
+    if L.n_points and z[L.point(L.S_PHI)][loaded].max(initial=0.0) > opts.penetration_tolerance:
+        return None, None
+    # Only when the pairs that kept the looser solution from tightening are mostly sliding
+    # ones: the loose stage planned a slip. Where loaded gaps cannot close (distance pairs:
+    # the rolling spheres, plane_shoe, whose starts cannot rest), starting tighter does not help.
+    cert = solver.infeasibility_certificate(mpcc, ws, sqp_res.iterate, schedule[1])
+    if not cert.get("friction", 0.0) > cert.get("distance", 0.0) + cert.get("equality", 0.0):
+        return None, cert
+    return schedule[1], cert
 
 
 def _ended_infeasible(sqp_res) -> bool:

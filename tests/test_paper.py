@@ -397,3 +397,60 @@ def test_paper_loop_is_recorded_and_not_mixed_on_resume(tiny_dir, tmp_path):
     assert [r["loop"] for r in journal] == ["stocs_pin", "paper"]
     bench_main(args + ["--resume"])  # our loop again: reuses the first run only
     assert "1 more reused with --resume" in (out / "tables.md").read_text()
+
+
+@needs_paper
+def test_plane_drug_rolls_in_true_contact_after_a_tight_restart(paper_tasks):
+    """The bottle rolls on its rim. Its homotopy from 1e-2 plans the rim sliding about 2 mm
+    per step with the friction inside the cone, and no step at 1e-4 stops that slip; the
+    tight restart (``StocsOptions.tight_restart``) starts again at 1e-4 and the plan rolls.
+    Without the restart the plan fails the check, with forces across gaps."""
+    from dataclasses import replace
+
+    from stocs_pin.oracle import OracleKind
+    from stocs_pin.stocs import solve
+    from stocs_pin.verify import LOADED_GAP_TOLERANCE
+
+    p = paper_tasks["plane_drug"]
+    options = p.stocs_options(OracleKind("TAMVO+SD+TS"), time_limit=120)
+
+    def run(opts):
+        return solve(p.problem, p.points, opts, object_mesh=p.task.mesh, environment_parts=p.task.environment_parts)
+
+    plain = run(replace(options, tight_restart=False))
+    assert not plain.success and plain.status == "check_failed"
+    assert plain.verification["widest_loaded_gap"] > LOADED_GAP_TOLERANCE
+
+    r = run(options)
+    assert r.success, r.message
+    starts = [log.qps[0].eps for log in r.iterations]
+    assert starts[0] == pytest.approx(1e-2) and all(e == pytest.approx(1e-4) for e in starts[1:]), starts
+    # What decided it: the pairs that kept the 1e-2 plan from tightening are the sliding ones.
+    cert = r.iterations[0].tightening_certificate
+    assert cert["friction"] > 2 * (cert["distance"] + cert["equality"]) > 0, cert
+    # Recomputed here, not read from the check: at every step the loaded points touch.
+    env, weight = p.problem.environment, p.problem.weight
+    for pose, idx, forces in zip(r.poses, r.contact_indices, r.contact_forces):
+        world = p.points[idx] @ pose.rotation.T + pose.translation
+        loaded = np.linalg.norm(forces, axis=1) > 1e-2 * weight
+        assert loaded.any()
+        assert np.all(env.distance(world[loaded]) <= LOADED_GAP_TOLERANCE)
+        assert env.distance(p.points @ pose.rotation.T + pose.translation).min() >= -1e-3
+    assert r.verification["mesh_penetration"] <= 1e-3
+
+
+@needs_paper
+def test_a_plan_with_forces_across_millimetres_is_not_restarted(paper_tasks):
+    """plane_sphere cannot rest at its start in true contact (tools/check_rest_poses.py):
+    its relaxed plan carries load across more than the 1 mm penetration tolerance, so the
+    tight restart does not fire and the failure comes as fast as without it."""
+    from stocs_pin.oracle import OracleKind
+    from stocs_pin.stocs import solve
+
+    p = paper_tasks["plane_sphere"]
+    r = solve(p.problem, p.points, p.stocs_options(OracleKind("TAMVO+SD+TS"), time_limit=120),
+              object_mesh=p.task.mesh, environment_parts=p.task.environment_parts)
+    assert not r.success and r.status == "check_failed"
+    assert r.verification["widest_loaded_gap"] > 1e-3
+    assert all(log.qps[0].eps == pytest.approx(1e-2) for log in r.iterations)
+    assert all(log.tightening_certificate is None for log in r.iterations)

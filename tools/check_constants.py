@@ -65,6 +65,8 @@ def variants():
         ("resume_relaxed = False", {}, lambda o: replace(o, resume_relaxed=False)),
         # Found on sofa_pillow.
         ("deep_candidates = False", {}, lambda o: replace(o, deep_candidates=False)),
+        # Found on plane_drug (a paper task, not among these).
+        ("tight_restart = False", {}, lambda o: replace(o, tight_restart=False)),
     ]
 
 

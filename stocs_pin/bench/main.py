@@ -292,7 +292,8 @@ def bench_main(argv=None) -> int:
              "sinking, uniqueness also for deep points, a relaxed solve ends the loop)") if lp == "paper" else
             ("stocs_pin's (support points for locally infeasible inner solves, hand-back to the "
              "oracle when a step sinks the cloud > 1 cm, points deeper than 1 mm added despite "
-             "uniqueness, a relaxed solve stopped by the QP budget resumed)") for lp in loops) + ".",
+             "uniqueness, a relaxed solve stopped by the QP budget resumed, a relaxed plan that "
+             "slid where it must not restarted once at the tighter relaxation)") for lp in loops) + ".",
         "",
     ]
     printed = []
