@@ -130,8 +130,8 @@ class StocsOptions:
             :attr:`OuterIterationLog.tightening_certificate`) lies mostly in the sliding
             pairs: the loose first stage (1e-2) lets friction act along slips of up to the
             object's size per step, and the plan slid where it must roll or stick. On
-            plane_drug the bottle's rim slid 2 mm per step; from 1e-4 it rolls, in true
-            contact. Only a solve that would otherwise fail is restarted, so every plan
+            plane_drug the bottle's rim slid 2 mm per step with friction inside the cone;
+            from 1e-4 its plan obeys the friction law, in true contact. Only a solve that would otherwise fail is restarted, so every plan
             that succeeds without it is unchanged (README: the measurement on all 30
             tasks and on other cloud seeds). False ends the loop there, as the paper's.
             Default True.
@@ -716,8 +716,9 @@ def _tighter_start(opts: StocsOptions, solver: SQPSolver, mpcc: InnerMPCC, ws, s
     if L.n_points and z[L.point(L.S_PHI)][loaded].max(initial=0.0) > opts.penetration_tolerance:
         return None, None
     # Only when the pairs that kept the looser solution from tightening are mostly sliding
-    # ones: the loose stage planned a slip. Where loaded gaps cannot close (distance pairs:
-    # the rolling spheres, plane_shoe, whose starts cannot rest), starting tighter does not help.
+    # ones: the loose stage planned a slip. Not for loaded gaps that cannot close (distance
+    # pairs), nor for a consistent linearisation (a certificate of 0: the tightening crept,
+    # as on plane_mustard seed 2 and box_ledge seed 4, and a restart does not help there).
     cert = solver.infeasibility_certificate(mpcc, ws, sqp_res.iterate, schedule[1])
     if not cert.get("friction", 0.0) > cert.get("distance", 0.0) + cert.get("equality", 0.0):
         return None, cert

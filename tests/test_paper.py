@@ -403,8 +403,9 @@ def test_paper_loop_is_recorded_and_not_mixed_on_resume(tiny_dir, tmp_path):
 def test_plane_drug_rolls_in_true_contact_after_a_tight_restart(paper_tasks):
     """The bottle rolls on its rim. Its homotopy from 1e-2 plans the rim sliding about 2 mm
     per step with the friction inside the cone, and no step at 1e-4 stops that slip; the
-    tight restart (``StocsOptions.tight_restart``) starts again at 1e-4 and the plan rolls.
-    Without the restart the plan fails the check, with forces across gaps."""
+    tight restart (``StocsOptions.tight_restart``) starts again at 1e-4 and the plan obeys
+    the friction law in true contact. Without the restart the plan fails the check, with
+    forces across gaps."""
     from dataclasses import replace
 
     from stocs_pin.oracle import OracleKind

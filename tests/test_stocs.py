@@ -12,7 +12,7 @@ from stocs_pin.stocs import StocsResult, solve, solve_task, stocs_options_for
 from stocs_pin.tasks import load_builtin
 from stocs_pin.verify import CHECK_FAILED, check, check_task
 
-TASKS = ["box_push", "box_pivot", "ltool_rotate", "sphere_roll", "blob_pivot"]
+TASKS = ["box_push", "box_pivot", "ltool_rotate", "sphere_roll", "blob_pivot", "cylinder_rim_roll"]
 
 
 @pytest.fixture(scope="module")
@@ -49,6 +49,26 @@ def test_builtin_task_solves_and_the_physics_holds(solved, name):
     assert result.verification is not None and result.verification["failures"] == []
     # The solver's own report agrees with the independent check.
     assert result.penetration == pytest.approx(phys.penetration, abs=1e-9)
+
+
+def test_the_tilted_cylinder_walks_along_its_rim(solved):
+    """cylinder_rim_roll: the load rides on the base rim throughout, and the rim point that
+    carries it advances by about the 0.8 rad of the roll (the plan pivots on one rim sample
+    after another; recomputed from the poses and the cloud, not read from the check)."""
+    task, result = solved["cylinder_rim_roll"]
+    assert result.success, result.message
+    env, weight, cloud = task.problem.environment, task.problem.weight, task.points
+    angles = []
+    for pose, idx, forces in zip(result.poses, result.contact_indices, result.contact_forces):
+        loaded = np.linalg.norm(forces, axis=1) > 1e-2 * weight
+        p = cloud[idx[loaded]]
+        assert len(p) and np.all(p[:, 2] < 1e-3) and np.all(np.linalg.norm(p[:, :2], axis=1) > 0.029)
+        assert np.all(env.distance(p @ pose.rotation.T + pose.translation) <= 5e-5)
+        # The most loaded point's angle on the rim, in the object frame.
+        top = p[np.argmax(np.linalg.norm(forces[loaded], axis=1))]
+        angles.append(np.arctan2(top[1], top[0]))
+    assert np.all(np.diff(angles) >= -1e-9)  # never back
+    assert angles[-1] - angles[0] == pytest.approx(0.8, abs=0.15)
 
 
 def test_a_converged_plan_that_fails_the_check_is_not_a_success():

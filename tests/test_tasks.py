@@ -28,7 +28,8 @@ from stocs_pin.tasks import (
 
 BUILTIN = ["blob_pivot", "box_board", "box_bowl", "box_corner", "box_ledge", "box_pivot", "box_push",
            "box_shelf", "box_slope", "box_step", "box_wall", "box_wall_pivot", "box_wall_slide",
-           "cylinder_curve", "cylinder_wall", "edge_wall_slide", "ltool_rotate", "sphere_roll"]
+           "cylinder_curve", "cylinder_rim_roll", "cylinder_wall", "edge_wall_slide", "ltool_rotate",
+           "sphere_roll"]
 OBJECTS = MODELS_DIR / "objects"
 
 
@@ -150,6 +151,24 @@ def test_sphere_rolls_without_slipping(tasks):
     distance = np.linalg.norm((problem.goal.translation - problem.start.translation)[:2])
     assert angle == pytest.approx(np.pi / 2)
     assert distance == pytest.approx(0.05 * angle, rel=1e-9)
+
+
+def test_cylinder_rim_roll_poses_roll_without_slipping(tasks):
+    """Start and goal are Ry(40 deg) Rz(-psi) at psi = 0 and 0.8 rad: the tilt is the same,
+    the relative rotation is 0.8 rad about the cylinder's own axis, and the origin moves
+    r x 0.8 along +y (heights aside, which rest_placement set on the cloud)."""
+    problem = tasks["cylinder_rim_roll"].problem
+    start, goal = problem.start, problem.goal
+    for pose in (start, goal):
+        axis = pose.rotation[:, 2]
+        assert np.degrees(np.arccos(axis[2])) == pytest.approx(40.0, abs=1e-6)
+    np.testing.assert_allclose(pin.log3(start.rotation.T @ goal.rotation), [0.0, 0.0, -0.8], atol=1e-9)
+    np.testing.assert_allclose((goal.translation - start.translation)[:2], [0.0, 0.03 * 0.8], atol=1e-12)
+    # The centre of mass lies beyond the rim point in contact: the robot must hold it.
+    com = start.act(problem.body.com)
+    world = tasks["cylinder_rim_roll"].points @ start.rotation.T + start.translation
+    contact = world[np.argmin(world[:, 2])]
+    assert com[0] - contact[0] > 0.008
 
 
 def test_box_step_uses_exact_primitives(tasks):

@@ -33,7 +33,7 @@ from stocs_pin.tasks import load_builtin  # noqa: E402
 
 HELD_OUT = ("box_board", "box_wall", "box_corner", "box_shelf", "cylinder_wall", "box_wall_pivot", "box_step",
             "box_slope", "box_ledge", "box_bowl", "cylinder_curve", "box_wall_slide",
-            "edge_wall_slide")
+            "edge_wall_slide", "cylinder_rim_roll")
 # box_ledge chose FINISH_EXTRA and resume_relaxed: leave it out when checking those.
 
 
