@@ -397,12 +397,8 @@ class Complementarity(ConstraintBlock):
     @staticmethod
     def pair_scale(model) -> np.ndarray:
         """``s_ab`` of each pair, in the order of ``complementarity_pairs`` (N m or N m/s)."""
-        ca, _ = model.complementarity_pairs()
-        L = model.layout
-        normal = np.zeros(L.size, dtype=bool)
-        if L.n_points:
-            normal[L.point(L.LAM_N)] = True
-        return np.where(normal[ca], model.force_scale * model.length_scale, model.force_scale * model.speed_scale)
+        return np.where(model.distance_pair_mask(), model.force_scale * model.length_scale,
+                        model.force_scale * model.speed_scale)
 
     def assemble(self, q, rows, jac):
         model = q.model

@@ -446,6 +446,16 @@ class InnerMPCC:
         mask[L.step(ANG).ravel()] = True
         return mask
 
+    def distance_pair_mask(self) -> np.ndarray:
+        """Which complementarity pairs (in the order of :meth:`complementarity_pairs`) are
+        distance pairs ``(lam_n, s_phi)``; the others are the sliding pairs."""
+        a, _ = self.complementarity_pairs()
+        L = self.layout
+        normal = np.zeros(L.size, dtype=bool)
+        if L.n_points:
+            normal[L.point(L.LAM_N)] = True
+        return normal[a]
+
     def complementarity_pairs(self) -> tuple[np.ndarray, np.ndarray]:
         """Global indices ``(a, b)`` of the complementarity pairs ``0 <= a _|_ b >= 0``."""
         L = self.layout

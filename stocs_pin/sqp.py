@@ -526,17 +526,22 @@ class SQPSolver:
         u_all = np.concatenate([np.where(hi >= INF, INF, ins * (hi - cin)), dhi])
         return A, b, C, l_all, u_all
 
-    def infeasibility_certificate(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float) -> dict:
+    def infeasibility_certificate(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate,
+                                  eps: float) -> dict | None:
         """Which rows must give for one step from ``it`` at relaxation ``eps``: the l1
         phase-1 LP of the linearisation (minimise the sum of the elastic variables on the
         equality and complementarity rows, as :func:`_elastic` but with an l1 cost, whose
-        solutions are sparse). Returns the elastic sum per kind of row, scaled as the rows
-        are: ``"distance"`` (the pairs ``(lam_n, s_phi)``), ``"friction"`` (the sliding
-        pairs ``(lam_f, s_slip)`` and ``(gamma, s_cone)``), ``"equality"``; all 0 when the
-        linearisation is consistent. Empty when the LP fails."""
+        solutions are sparse), subject to the step bounds. Returns the elastic sum per kind
+        of row, each in its rows' scaling: ``"distance"`` (the pairs ``(lam_n, s_phi)``),
+        ``"friction"`` (the sliding pairs ``(lam_f, s_slip)`` and ``(gamma, s_cone)``),
+        ``"equality"``; all 0 when the linearisation is consistent; None when the LP fails.
+        Refreshes the frames of ``ws`` at ``it``."""
         mpcc.refresh_frames(ws, it)
         A, b, C, l, u = self._qp_rows(mpcc, ws, it, eps)
-        n, n_eq, n_in = A.shape[1], A.shape[0], C.shape[0]
+        n, n_eq = A.shape[1], A.shape[0]
+        # The last n rows of C are the step bounds: LP variable bounds here.
+        n_in = C.shape[0] - n
+        C, (l, u), (dlo, dhi) = C[:n_in], (l[:n_in], u[:n_in]), (l[n_in:], u[n_in:])
         comp = mpcc.rows.complementarity_rows
         n_c = len(comp)
         # Variables [d, e+ (n_eq), e- (n_eq), e_c (n_c)]: A d + e+ - e- = b, C_c d - e_c <= u_c.
@@ -545,19 +550,17 @@ class SQPSolver:
         pick = sp.csr_matrix((-np.ones(n_c), (comp, np.arange(n_c))), shape=(n_in, n_c))
         C_x = sp.hstack([C, sp.csr_matrix((n_in, 2 * n_eq)), pick]).tocsr()
         upper, lower = u < INF, l > -INF
+        bounds = np.vstack([np.column_stack([np.where(dlo <= -INF, -np.inf, dlo), np.where(dhi >= INF, np.inf, dhi)]),
+                            np.column_stack([np.zeros(2 * n_eq + n_c), np.full(2 * n_eq + n_c, np.inf)])])
         res = linprog(np.concatenate([np.zeros(n), np.ones(2 * n_eq + n_c)]),
                       A_ub=sp.vstack([C_x[upper], -C_x[lower]]).tocsr(), b_ub=np.concatenate([u[upper], -l[lower]]),
-                      A_eq=A_eq, b_eq=b, bounds=[(None, None)] * n + [(0, None)] * (2 * n_eq + n_c), method="highs")
+                      A_eq=A_eq, b_eq=b, bounds=bounds, method="highs")
         if res.status != 0:
-            return {}
+            return None
         x = np.asarray(res.x)
         e_c = x[n + 2 * n_eq:]
-        L = mpcc.layout
-        a, _ = mpcc.complementarity_pairs()
-        distance = np.zeros(L.size, dtype=bool)
-        if L.n_points:
-            distance[L.point(L.LAM_N)] = True
-        return {"distance": float(e_c[distance[a]].sum()), "friction": float(e_c[~distance[a]].sum()),
+        distance = mpcc.distance_pair_mask()
+        return {"distance": float(e_c[distance].sum()), "friction": float(e_c[~distance].sum()),
                 "equality": float(x[n:n + 2 * n_eq].sum())}
 
     def _solve_qp(self, layout: _QPLayout, H, A, b, C, l, u, last_resort: bool = False):
@@ -712,10 +715,7 @@ class SQPSolver:
         distance pairs alone (at 1e-4) polished in 2 QPs."""
         a, b = mpcc.complementarity_pairs()
         L = mpcc.layout
-        distance = np.zeros(L.size, dtype=bool)
-        if L.n_points:
-            distance[L.point(L.LAM_N)] = True
-        keep = distance[a]
+        keep = mpcc.distance_pair_mask()
         a, b = a[keep], b[keep]
         scale = mpcc.variable_scale()
         z = it.values

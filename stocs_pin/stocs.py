@@ -462,8 +462,8 @@ def solve(
         budget = opts.inner_iterations + opts.inner_iterations_growth * (k - 1)
         interrupt = None
         # The first inner solve of the loop, or of a tight restart, starts from scratch.
-        fresh = k == 1 or k == restarted_at
-        if np.isfinite(opts.exchange_penetration) and (grew or fresh):
+        starts_over = k == 1 or k == restarted_at
+        if np.isfinite(opts.exchange_penetration) and (grew or starts_over):
             start_depth = closest.deepest_penetration(it.rotations, it.positions)
             # A shortened step cannot free the index points: the held rule needs full steps.
             interrupt = sinking_test(closest, mpcc, opts.exchange_penetration, start_depth,
@@ -471,7 +471,7 @@ def solve(
         # Fresh points that penetrate cannot be pushed out while the old active contacts
         # stay closed (the linearised complementarity pins them): that first plain QP
         # is infeasible, and proving it costs proxsuite its iteration cap.
-        start_elastic = bool(grew and not fresh and mpcc.index_penetration(it) > 0.0)
+        start_elastic = bool(grew and not starts_over and mpcc.index_penetration(it) > 0.0)
         interrupt = _with_deadline(interrupt, t_start, opts.time_limit)
         # A relaxed solve that the budget stopped resumes at the relaxation it reached, unless
         # the oracle changed the problem (then the homotopy starts again).
@@ -504,8 +504,20 @@ def solve(
         if ended and penetration <= opts.penetration_tolerance:
             added = refine.deepest(it) if refine is not None else {}
             tighter = None
-            if not added and restart_eps is None:
-                tighter, logs[-1].tightening_certificate = _tighter_start(opts, solver, mpcc, ws, sqp_res)
+            time_left = opts.time_limit is None or time.perf_counter() - t_start < opts.time_limit
+            if not added and restart_eps is None and k < opts.max_outer_iterations and time_left:
+                def fails_check():
+                    from .verify import check
+
+                    plan = _result(problem, mpcc, ws, it, [c // n_parts for c in contact_sets], history, logs,
+                                   closest, True, sqp_res.status, "", 0.0, cloud)
+                    plan.refined_points = cloud[n_given:].copy()
+                    if n_parts > 1:
+                        plan.contact_parts = [c % n_parts for c in contact_sets]
+                    return not check(problem, plan, cloud[:n_given], opts).passes()
+
+                tighter, logs[-1].tightening_certificate = _tight_restart_eps(opts, solver, mpcc, ws, sqp_res,
+                                                                              fails_check)
             if tighter is not None:
                 restart_eps, restarted_at = tighter, k + 1
                 it, ws = _fresh_start(problem, cloud, mpcc, n_parts)
@@ -532,7 +544,7 @@ def solve(
         if opts.time_limit is not None and time.perf_counter() - t_start > opts.time_limit:
             timed_out = f"time limit of {opts.time_limit:g} s reached after {k} outer iterations"
             break
-        if not grew and not fresh:
+        if not grew and not starts_over:
             if ended:
                 status, message = Status.INFEASIBLE, (
                     f"stalled: whole-cloud penetration {penetration:.2e} m but the oracle found no new point")
@@ -624,7 +636,7 @@ class _MeshRefinement:
 
 def _verified(problem, result: StocsResult, cloud, opts, object_mesh, environment_parts) -> StocsResult:
     """Attach the independent check; a converged plan that fails it is not a success."""
-    from .verify import CHECK_FAILED, check
+    from .verify import CHECK_FAILED, check  # looked up at call time (tests replace it)
 
     physics = check(problem, result, cloud, opts, mesh=object_mesh, environment_parts=environment_parts)
     result.verification = physics.summary()
@@ -698,29 +710,39 @@ def _fresh_start(problem: TrajectoryProblem, cloud: np.ndarray, mpcc: InnerMPCC,
     return mpcc.transfer(empty, empty_ws, empty.initial_iterate(empty_ws))
 
 
-def _tighter_start(opts: StocsOptions, solver: SQPSolver, mpcc: InnerMPCC, ws, sqp_res):
-    """``(eps, certificate)``: the relaxation a tight restart starts at
-    (``StocsOptions.tight_restart``), the stage after the one a relaxed inner solve reached,
-    or None when the rule does not apply; and the certificate it was decided on, if any."""
+def _tight_restart_eps(opts: StocsOptions, solver: SQPSolver, mpcc: InnerMPCC, ws, sqp_res,
+                       fails_check: Callable[[], bool]):
+    """``(eps, certificate)`` of the tight restart (``StocsOptions.tight_restart``): the stage
+    after the one a relaxed inner solve reached, or None when the rule does not apply; and
+    the certificate it was decided on, if one was computed. The cheap conditions are tested
+    first, the plan's check (``fails_check``) and the certificate's LP last."""
     if not opts.tight_restart or sqp_res.status is not Status.RELAXED or sqp_res.out_of_budget:
         return None, None
+    # A restart must itself be a homotopy: from 1e-4, with 1e-6 to go (not a lone eps_min
+    # stage, which nothing measured).
     schedule = opts.sqp.scholtes.schedule(sqp_res.eps)
-    if len(schedule) < 2:
+    if len(schedule) < 3:
         return None, None
-    # Only a plan that touches where it pushes, within the penetration tolerance: then which
-    # points carry the load is right and what failed is the friction law. Forces across
-    # centimetres (fractal_koala: 32 mm) are a wrong contact mode, and a restart from the
-    # interpolated poses there ran into the bench's 300 s instead of failing in 18 s.
+    # Only a plan that touches where it pushes, within the penetration tolerance, on the
+    # solver's own distances (the slacks s_phi, = phi at a converged stage): then which points
+    # carry the load is right and what failed is the friction law. Forces across centimetres
+    # (fractal_koala: 32 mm) are a wrong contact mode, and a restart from the interpolated
+    # poses there ran into the bench's 300 s instead of failing in 18 s.
     L, z = mpcc.layout, sqp_res.iterate.values
     loaded = z[L.point(L.LAM_N)] > LOADED_FORCE_FRACTION * mpcc.force_scale
     if L.n_points and z[L.point(L.S_PHI)][loaded].max(initial=0.0) > opts.penetration_tolerance:
+        return None, None
+    # Only a plan that fails the check: every plan that passes is kept as it is.
+    if not fails_check():
         return None, None
     # Only when the pairs that kept the looser solution from tightening are mostly sliding
     # ones: the loose stage planned a slip. Not for loaded gaps that cannot close (distance
     # pairs), nor for a consistent linearisation (a certificate of 0: the tightening crept,
     # as on plane_mustard seed 2 and box_ledge seed 4, and a restart does not help there).
+    # The sums add elastics of rows in their own scalings (force / weight, work / (W L),
+    # W L / dt): a heuristic share, not a like-for-like measure.
     cert = solver.infeasibility_certificate(mpcc, ws, sqp_res.iterate, schedule[1])
-    if not cert.get("friction", 0.0) > cert.get("distance", 0.0) + cert.get("equality", 0.0):
+    if cert is None or not cert["friction"] > cert["distance"] + cert["equality"]:
         return None, cert
     return schedule[1], cert
 

@@ -400,7 +400,7 @@ def test_paper_loop_is_recorded_and_not_mixed_on_resume(tiny_dir, tmp_path):
 
 
 @needs_paper
-def test_plane_drug_rolls_in_true_contact_after_a_tight_restart(paper_tasks):
+def test_plane_drug_reaches_true_contact_after_a_tight_restart(paper_tasks):
     """The bottle rolls on its rim. Its homotopy from 1e-2 plans the rim sliding about 2 mm
     per step with the friction inside the cone, and no step at 1e-4 stops that slip; the
     tight restart (``StocsOptions.tight_restart``) starts again at 1e-4 and the plan obeys
@@ -424,11 +424,11 @@ def test_plane_drug_rolls_in_true_contact_after_a_tight_restart(paper_tasks):
 
     r = run(options)
     assert r.success, r.message
-    starts = [log.qps[0].eps for log in r.iterations]
+    starts = [log.qps[0].eps for log in r.iterations if log.qps]
     assert starts[0] == pytest.approx(1e-2) and all(e == pytest.approx(1e-4) for e in starts[1:]), starts
     # What decided it: the pairs that kept the 1e-2 plan from tightening are the sliding ones.
     cert = r.iterations[0].tightening_certificate
-    assert cert["friction"] > 2 * (cert["distance"] + cert["equality"]) > 0, cert
+    assert cert["friction"] > 2 * (cert["distance"] + cert["equality"]), cert
     # Recomputed here, not read from the check: at every step the loaded points touch.
     env, weight = p.problem.environment, p.problem.weight
     for pose, idx, forces in zip(r.poses, r.contact_indices, r.contact_forces):
@@ -444,7 +444,7 @@ def test_plane_drug_rolls_in_true_contact_after_a_tight_restart(paper_tasks):
 def test_a_plan_with_forces_across_millimetres_is_not_restarted(paper_tasks):
     """plane_sphere cannot rest at its start in true contact (tools/check_rest_poses.py):
     its relaxed plan carries load across more than the 1 mm penetration tolerance, so the
-    tight restart does not fire and the failure comes as fast as without it."""
+    tight restart does not fire (nor its LP run)."""
     from stocs_pin.oracle import OracleKind
     from stocs_pin.stocs import solve
 
@@ -453,5 +453,7 @@ def test_a_plan_with_forces_across_millimetres_is_not_restarted(paper_tasks):
               object_mesh=p.task.mesh, environment_parts=p.task.environment_parts)
     assert not r.success and r.status == "check_failed"
     assert r.verification["widest_loaded_gap"] > 1e-3
-    assert all(log.qps[0].eps == pytest.approx(1e-2) for log in r.iterations)
+    # Its last inner solve ended relaxed (not for want of QPs): the rule was considered.
+    assert r.iterations[-1].sqp_status == "relaxed"
+    assert all(log.qps[0].eps == pytest.approx(1e-2) for log in r.iterations if log.qps)
     assert all(log.tightening_certificate is None for log in r.iterations)

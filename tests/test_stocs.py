@@ -296,3 +296,46 @@ def test_a_relaxed_solve_stopped_by_the_budget_resumes_at_its_relaxation(monkeyp
     assert starts[0] is None and starts[2] == starts[1] < options.sqp.scholtes.eps_initial
     stopped = solve_task(task, replace(options, resume_relaxed=False))
     assert not stopped.success and len(stopped.iterations) == 1, stopped.message
+
+
+def test_a_relaxed_plan_that_slid_restarts_tighter_from_the_interpolated_poses(monkeypatch):
+    """The tight restart's control flow (``StocsOptions.tight_restart``) on box_push, without
+    the paper's models: the first inner solve's 1e-4 stage is made to fail, so that it ends
+    relaxed at 1e-2, and the certificate is made to lie in the sliding pairs. The loop then
+    solves again from 1e-4, from the same interpolated poses as its first solve, and reaches
+    true contact. With the option off the relaxed plan is the result, and fails the check."""
+    from stocs_pin.sqp import SQPSolver, Status
+
+    task = load_builtin("box_push")
+    solve_inner, run_stage = SQPSolver.solve, SQPSolver._run_stage
+    starts = []
+
+    def spy(self, mpcc, iterate, *args, **kwargs):
+        starts.append((iterate.positions.copy(), iterate.rotations.copy(), kwargs.get("eps_start")))
+        return solve_inner(self, mpcc, iterate, *args, **kwargs)
+
+    def first_fails_to_tighten(self, mpcc, ws, it, eps, tol, run, **kwargs):
+        if len(starts) == 1 and eps < 1e-2:
+            return Status.INFEASIBLE, "forced failure", it
+        return run_stage(self, mpcc, ws, it, eps, tol, run, **kwargs)
+
+    certificate = {"distance": 0.0, "friction": 1.0, "equality": 0.0}
+    monkeypatch.setattr(SQPSolver, "solve", spy)
+    monkeypatch.setattr(SQPSolver, "_run_stage", first_fails_to_tighten)
+    monkeypatch.setattr(SQPSolver, "infeasibility_certificate", lambda self, *args: certificate)
+
+    result = solve_task(task, stocs_options_for(task))
+    assert result.success, result.message
+    first, restart = result.iterations[0], result.iterations[1]
+    assert first.sqp_status == "relaxed" and first.tightening_certificate == certificate
+    assert starts[0][2] is None and starts[1][2] == pytest.approx(1e-4)
+    assert restart.qps[0].eps == pytest.approx(1e-4)
+    np.testing.assert_array_equal(starts[1][0], starts[0][0])
+    np.testing.assert_array_equal(starts[1][1], starts[0][1])
+    assert all(log.qps[0].eps == pytest.approx(1e-4) for log in result.iterations[1:])
+
+    starts.clear()
+    kept = solve_task(task, stocs_options_for(task, tight_restart=False))
+    assert len(starts) == 1 and kept.outer_iterations == 1
+    assert not kept.success and kept.status == "check_failed"
+    assert kept.iterations[0].tightening_certificate is None
