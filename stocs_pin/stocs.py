@@ -718,10 +718,10 @@ def _tight_restart_eps(opts: StocsOptions, solver: SQPSolver, mpcc: InnerMPCC, w
     first, the plan's check (``fails_check``) and the certificate's LP last."""
     if not opts.tight_restart or sqp_res.status is not Status.RELAXED or sqp_res.out_of_budget:
         return None, None
-    # A restart must itself be a homotopy: from 1e-4, with 1e-6 to go (not a lone eps_min
-    # stage, which nothing measured).
+    # From 1e-2 the restart is a homotopy (1e-4, 1e-6); from 1e-4 it is a lone stage at
+    # eps_min, measured on one case only (plate_plate seed 1: true contact, see the README).
     schedule = opts.sqp.scholtes.schedule(sqp_res.eps)
-    if len(schedule) < 3:
+    if len(schedule) < 2:
         return None, None
     # Only a plan that touches where it pushes, within the penetration tolerance, on the
     # solver's own distances (the slacks s_phi, = phi at a converged stage): then which points
