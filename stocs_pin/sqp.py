@@ -122,6 +122,12 @@ class ScholtesOptions:
         polish_iterations: polishing rounds (one QP each, :meth:`SQPSolver._polish`).
             Default 6: the built-in tasks needed 1-4 (with 3, ltool_rotate fails; 12 changes
             nothing on the 7 tasks of ``tools/check_constants.py``' shedding set).
+        bisect_final: when the final stage (eps_min) fails, not for want of QPs, from the
+            converged stage before it, try once at the geometric mean of the two (1e-5
+            after 1e-4), warm-started from that stage's solution, then eps_min again. On
+            plane_mustard seed 2 and plate_plate seed 1 the 1e-6 stage crept (4 plain QPs
+            cut the violation by less than half) and the plan ended relaxed; with the
+            intermediate stage both reach true contact (README). Default True.
     """
 
     eps_initial: float = 1e-2
@@ -132,6 +138,7 @@ class ScholtesOptions:
     polish_below: float = 1e-4
     polish_iterations: int = 6
     shed_stages: bool = True
+    bisect_final: bool = True
 
     def __post_init__(self):
         if not (0 < self.eps_min <= self.eps_initial):
@@ -667,7 +674,11 @@ class SQPSolver:
         status, message, eps, polished = Status.ITERATION_LIMIT, "", schedule[0], False
         out_of_budget = False
         reached = None  # (eps, iterate) of the last converged stage
-        for stage, eps in enumerate(schedule):
+        bisect = opts.scholtes.bisect_final
+        stage = -1
+        while stage + 1 < len(schedule):
+            stage += 1
+            eps = schedule[stage]
             final = stage == len(schedule) - 1
             tol = opts.tolerance if final else max(opts.tolerance, opts.scholtes.stage_tolerance)
             status, message, it = self._stage(mpcc, ws, it, eps, tol, run, tightening=reached is not None,
@@ -675,6 +686,15 @@ class SQPSolver:
             if status is Status.STALLED and not final:
                 # Within 10x the stage tolerance: good enough to warm-start the next stage.
                 status = Status.CONVERGED
+            if (bisect and final and status is Status.INFEASIBLE and reached is not None
+                    and run.used < run.budget):
+                # The final stage failed from the converged one before it: try once halfway
+                # (in log eps) from that stage's solution, then eps_min again.
+                bisect = False
+                schedule.insert(stage, float(np.sqrt(reached[0] * eps)))
+                stage -= 1
+                it = reached[1]
+                continue
             if status in (Status.INFEASIBLE, Status.ITERATION_LIMIT) and reached is not None:
                 # Keep the solution of the last converged relaxation rather than a failed
                 # iterate of the tighter one.

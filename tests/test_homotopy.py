@@ -362,7 +362,7 @@ def test_a_failed_tightening_stage_keeps_the_looser_solution(monkeypatch):
     monkeypatch.setattr(SQPSolver, "_run_stage", failing_at_eps_min)
     pb = push_problem()
     mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
-    res = SQPSolver(SQPOptions()).solve(mpcc, mpcc.initial_iterate())
+    res = SQPSolver(SQPOptions(scholtes=ScholtesOptions(bisect_final=False))).solve(mpcc, mpcc.initial_iterate())
     assert res.status is Status.RELAXED and not res.converged and not res.ended_near_solution
     assert res.eps == pytest.approx(1e-4)
     np.testing.assert_array_equal(res.iterate.values, ends[1e-4])
@@ -398,3 +398,38 @@ def test_the_certificate_of_a_consistent_linearisation_is_zero(push):
     qp.solve()
     e = np.asarray(qp.results.x)[n:]
     assert sum(tight.values()) <= np.abs(e).sum() * (1 + 1e-6) + 1e-9
+
+
+def test_a_failed_final_stage_is_tried_once_halfway(monkeypatch):
+    """``ScholtesOptions.bisect_final``: when the stage at eps_min fails once after the one at
+    1e-4 converged, the solver tries 1e-5 from the 1e-4 solution, then eps_min again, and
+    converges there. Polishing is off, so that the stages are the schedule's."""
+    run_stage = SQPSolver._run_stage
+    stages = []
+
+    def failing_once_at_eps_min(self, mpcc, ws, it, eps, tol, run, **kw):
+        stages.append(eps)
+        if eps <= 1e-6 and stages.count(eps) == 1:
+            return Status.INFEASIBLE, "forced failure", it
+        return run_stage(self, mpcc, ws, it, eps, tol, run, **kw)
+
+    monkeypatch.setattr(SQPSolver, "_run_stage", failing_once_at_eps_min)
+    pb = push_problem()
+    mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
+    res = SQPSolver(SQPOptions(scholtes=ScholtesOptions(polish=False))).solve(mpcc, mpcc.initial_iterate())
+    assert res.converged and res.eps == pytest.approx(1e-6)
+    assert stages == pytest.approx([1e-2, 1e-4, 1e-6, 1e-5, 1e-6])
+    assert pairs_within(mpcc, res.iterate, 1e-6, SQPOptions().tolerance)
+    # Only once: a second failure at eps_min leaves the 1e-5 solution, relaxed.
+    stages.clear()
+
+    def failing_at_eps_min(self, mpcc, ws, it, eps, tol, run, **kw):
+        stages.append(eps)
+        if eps <= 1e-6:
+            return Status.INFEASIBLE, "forced failure", it
+        return run_stage(self, mpcc, ws, it, eps, tol, run, **kw)
+
+    monkeypatch.setattr(SQPSolver, "_run_stage", failing_at_eps_min)
+    res = SQPSolver(SQPOptions(scholtes=ScholtesOptions(polish=False))).solve(mpcc, mpcc.initial_iterate())
+    assert res.status is Status.RELAXED and res.eps == pytest.approx(1e-5)
+    assert stages == pytest.approx([1e-2, 1e-4, 1e-6, 1e-5, 1e-6])
