@@ -122,17 +122,17 @@ class StocsOptions:
             because its tighter stage failed from the looser stage's solution (not for
             want of QPs), the homotopy is started again, once, at that tighter stage, from
             the interpolated poses (as the first inner solve), with the index sets kept;
-            every later inner solve starts there too. Only if the relaxed plan touches
-            where it pushes (no force above 1 % of the weight across more than
-            ``penetration_tolerance``) and the l1 infeasibility certificate of its
-            linearisation at the tighter stage
-            (:meth:`~stocs_pin.sqp.SQPSolver.infeasibility_certificate`, recorded in
-            :attr:`OuterIterationLog.tightening_certificate`) lies mostly in the sliding
-            pairs: the loose first stage (1e-2) lets friction act along slips of up to the
-            object's size per step, and the plan slid where it must roll or stick. On
-            plane_drug the bottle's rim slid 2 mm per step with friction inside the cone;
-            from 1e-4 its plan obeys the friction law, in true contact. Only a solve that would otherwise fail is restarted, so every plan
-            that succeeds without it is unchanged (README: the measurement on all 30
+            every later inner solve starts there too. Only with outer iterations and time
+            left, if the relaxed plan touches where it pushes (no force above 1 % of the
+            weight across more than ``penetration_tolerance``), fails the independent
+            check, and the l1 infeasibility certificate of its linearisation at the
+            tighter stage (:meth:`~stocs_pin.sqp.SQPSolver.infeasibility_certificate`,
+            recorded in :attr:`OuterIterationLog.tightening_certificate`) lies mostly in
+            the sliding pairs: the loose first stage (1e-2) lets friction act along slips
+            of up to the object's size per step, and the plan slid where it must roll or
+            stick. On plane_drug the bottle's rim slid 2 mm per step with friction inside
+            the cone; from 1e-4 its plan obeys the friction law, in true contact. A plan
+            that passes the check is never restarted (README: the measurement on all 31
             tasks and on other cloud seeds). False ends the loop there, as the paper's.
             Default True.
         time_limit: wall-clock budget of the loop, s, or None (no limit, the default). It
