@@ -509,11 +509,8 @@ def solve(
                 def fails_check():
                     from .verify import check
 
-                    plan = _result(problem, mpcc, ws, it, [c // n_parts for c in contact_sets], history, logs,
-                                   closest, True, sqp_res.status, "", 0.0, cloud)
-                    plan.refined_points = cloud[n_given:].copy()
-                    if n_parts > 1:
-                        plan.contact_parts = [c % n_parts for c in contact_sets]
+                    plan = _result(problem, mpcc, ws, it, contact_sets, n_parts, history, logs, closest, True,
+                                   sqp_res.status, "", 0.0, cloud, n_given)
                     return not check(problem, plan, cloud[:n_given], opts).passes()
 
                 tighter, logs[-1].tightening_certificate = _tight_restart_eps(opts, solver, mpcc, ws, sqp_res,
@@ -552,11 +549,8 @@ def solve(
             if sqp_res.status is Status.INFEASIBLE:
                 status, message = Status.INFEASIBLE, f"inner problem locally infeasible: {sqp_res.message}"
                 break
-    result = _result(problem, mpcc, ws, it, [c // n_parts for c in contact_sets], history, logs, closest,
-                     success, status, message, time.perf_counter() - t_start, cloud)
-    if n_parts > 1:
-        result.contact_parts = [c % n_parts for c in contact_sets]
-    result.refined_points = cloud[n_given:].copy()
+    result = _result(problem, mpcc, ws, it, contact_sets, n_parts, history, logs, closest, success, status,
+                     message, time.perf_counter() - t_start, cloud, n_given)
     if timed_out:
         result.status, result.message = TIME_LIMIT, timed_out
     return _verified(problem, result, cloud[:n_given], opts, object_mesh, environment_parts)
@@ -767,8 +761,11 @@ def _add_support_points(opts: StocsOptions, problem: TrajectoryProblem, mpcc: In
     )
 
 
-def _result(problem, mpcc: InnerMPCC, ws, it: Iterate, index_sets, history, logs, closest, success, status,
-            message, elapsed, cloud) -> StocsResult:
+def _result(problem, mpcc: InnerMPCC, ws, it: Iterate, contact_sets, n_parts: int, history, logs, closest,
+            success, status, message, elapsed, cloud, n_given: int) -> StocsResult:
+    """The plan of iterate ``it``; ``contact_sets`` are coded ``cloud index * n_parts + part``
+    and ``cloud[n_given:]`` are the mesh refinement's points."""
+    index_sets = [c // n_parts for c in contact_sets]
     L = mpcc.layout
     mpcc.refresh_frames(ws, it)
     res = residuals(mpcc, ws, it, 0.0)
@@ -784,7 +781,7 @@ def _result(problem, mpcc: InnerMPCC, ws, it: Iterate, index_sets, history, logs
     forces = mpcc.contact_forces(ws, it)
     per_step_pts = [world[L.point_step == t] for t in range(L.n_steps)]
     per_step_f = [forces[L.point_step == t] for t in range(L.n_steps)]
-    return StocsResult(
+    result = StocsResult(
         success=success, status=status.value, message=message, pose_array=pose_array, twists=twists,
         robot_points=robot_points, robot_forces=robot_forces,
         contact_indices=[i.copy() for i in index_sets], contact_points=per_step_pts, contact_forces=per_step_f,
@@ -793,3 +790,7 @@ def _result(problem, mpcc: InnerMPCC, ws, it: Iterate, index_sets, history, logs
         complementarity=res.complementarity, balance_force=res.balance_force, balance_torque=res.balance_torque,
         time=elapsed,
     )
+    if n_parts > 1:
+        result.contact_parts = [c % n_parts for c in contact_sets]
+    result.refined_points = cloud[n_given:].copy()
+    return result
