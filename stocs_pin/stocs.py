@@ -105,6 +105,16 @@ class StocsOptions:
             whose deepest sample penetrates deeper than ``penetration_tolerance`` (exact
             distance) gets that sample as a new index point, appended to the cloud
             (``StocsResult.refined_points``), and the loop goes on. 0 disables. Default 1e-3.
+        touch_points: if :func:`solve` is given the object mesh, the mesh vertices on which
+            the object rests at the start and the goal (those within
+            ``loaded_gap_tolerance`` of the mesh's closest vertex there; at most
+            :data:`MAX_TOUCH_POINTS` per pose, the extreme ones) join the cloud before the
+            first oracle call, when the cloud comes no closer to the environment there than
+            that (:func:`touch_points`; ``StocsResult.refined_points``). The start and goal
+            are fixed and static, so the object must rest there on its true support: a
+            sphere sampled every 3.5 mm misses its lowest point by 0.2 mm, and no cloud
+            point under its centre can carry it (plane_sphere, sphere_roll). False: the
+            cloud as given. Default True.
         deep_candidates: the closest point of a step that penetrates deeper than
             ``penetration_tolerance`` joins the step's index set even within
             ``oracle.uniqueness`` of an index point: that point evidently does not keep it
@@ -153,6 +163,7 @@ class StocsOptions:
     loaded_gap_tolerance: float = LOADED_GAP_TOLERANCE
     second_contact_reach: float = 2e-3
     mesh_refinement: float = 1e-3
+    touch_points: bool = True
     deep_candidates: bool = True
     resume_relaxed: bool = True
     tight_restart: bool = True
@@ -240,7 +251,8 @@ class StocsResult:
     contact, aligned with ``contact_indices`` (a point may appear once per part); None
     when every contact is with the whole environment (a single part)."""
     refined_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    """Object-frame points the mesh refinement appended to the given cloud
+    """Object-frame points appended to the given cloud: the touch points
+    (:attr:`StocsOptions.touch_points`), then the mesh refinement's
     (:attr:`StocsOptions.mesh_refinement`); contact indices ``>= len(cloud)`` refer to
     them: the solver's cloud is ``vstack([cloud, refined_points])``."""
 
@@ -420,6 +432,14 @@ def solve(
     t_start = time.perf_counter()
     n_given = len(cloud)
     closest = ClosestPoints(cloud, problem.environment)
+    if opts.touch_points and object_mesh is not None:
+        touching = touch_points(problem, object_mesh.vertices, closest, opts.loaded_gap_tolerance)
+        if len(touching):
+            cloud = np.vstack([cloud, touching])
+            closest = ClosestPoints(cloud, problem.environment)
+            if opts.verbose:
+                log.info("      touch points: %d mesh vertice(s) the cloud misses at the start and goal",
+                         len(touching))
     refine = _MeshRefinement(object_mesh, problem.environment, opts) \
         if object_mesh is not None and opts.mesh_refinement > 0 else None
     T = problem.n_steps
@@ -585,6 +605,47 @@ def _contacts(problem: TrajectoryProblem, cloud: np.ndarray, index_sets, contact
         _, first = np.unique(fresh, return_index=True)
         out.append(np.concatenate([old, fresh[np.sort(first)]]))
     return out
+
+
+#: Touch points kept per pose at most (:func:`touch_points`).
+MAX_TOUCH_POINTS = 8
+#: Vertices whose grid distance is this close to the smallest one get an exact distance, m
+#: (a margin over the grid's interpolation error, a fraction of its cell).
+_TOUCH_BROAD_PHASE = 5e-3
+
+
+def touch_points(problem: TrajectoryProblem, vertices: np.ndarray, closest: ClosestPoints,
+                 band: float) -> np.ndarray:
+    """Object-frame mesh vertices on which the object rests at the start and the goal,
+    where the cloud (``closest``) does not reach them: ``(m, 3)``, possibly empty.
+
+    At each of the two poses, the vertices within ``band`` (m) of the closest vertex by
+    exact distance, if the cloud's closest point lies more than ``band`` farther. Where
+    more than :data:`MAX_TOUCH_POINTS` touch, those farthest apart in the tangent plane
+    are kept (a greedy farthest-point order from the closest vertex), since the support
+    polygon is what balance needs.
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    env, out = problem.environment, []
+    for pose in (problem.start, problem.goal):
+        R, x = pose.rotation, pose.translation
+        cloud_min = float(closest(R[None], x[None])[0][0])
+        world = vertices @ R.T + x
+        coarse = env.distance(world)
+        near = np.flatnonzero(coarse <= coarse.min() + _TOUCH_BROAD_PHASE)
+        phi, grad = env.evaluate_exact(world[near])
+        if not cloud_min > phi.min() + band:
+            continue
+        touching = near[phi <= phi.min() + band]
+        normal = grad[np.argmin(phi)] / max(np.linalg.norm(grad[np.argmin(phi)]), 1e-12)
+        flat = world[touching] - np.outer(world[touching] @ normal, normal)
+        chosen = [int(np.argmin(phi[phi <= phi.min() + band]))]
+        spread = np.linalg.norm(flat - flat[chosen[0]], axis=1)
+        while len(chosen) < min(MAX_TOUCH_POINTS, len(touching)) and spread.max() > 0:
+            chosen.append(int(np.argmax(spread)))
+            spread = np.minimum(spread, np.linalg.norm(flat - flat[chosen[-1]], axis=1))
+        out.append(vertices[touching[chosen]])
+    return np.unique(np.vstack(out), axis=0) if out else np.zeros((0, 3))
 
 
 class _MeshRefinement:
@@ -764,7 +825,7 @@ def _add_support_points(opts: StocsOptions, problem: TrajectoryProblem, mpcc: In
 def _result(problem, mpcc: InnerMPCC, ws, it: Iterate, contact_sets, n_parts: int, history, logs, closest,
             success, status, message, elapsed, cloud, n_given: int) -> StocsResult:
     """The plan of iterate ``it``; ``contact_sets`` are coded ``cloud index * n_parts + part``
-    and ``cloud[n_given:]`` are the mesh refinement's points."""
+    and ``cloud[n_given:]`` are the touch points and the mesh refinement's points."""
     index_sets = [c // n_parts for c in contact_sets]
     L = mpcc.layout
     mpcc.refresh_frames(ws, it)

@@ -337,13 +337,10 @@ def test_quick_bench_end_to_end(tmp_path):
     rows = list(csv.DictReader((out / "table2.csv").open()))
     assert [r["task"] for r in rows] == ["plane_cube", "plane_sphere"]
     for r in rows:
-        # Issue 12: the rolling sphere does not reach true contact with the default
-        # homotopy yet; the bench must report that as a failure, with the loaded gap.
-        if r["task"] == "plane_sphere" and r["success"] != "true":
-            assert float(r["widest_loaded_gap_m"]) > 5e-5, r
-        else:
-            assert r["success"] == "true", r
-            assert float(r["widest_loaded_gap_m"]) <= 5e-5, r
+        # Both in true contact (plane_sphere rests on its touch point, the pole vertex that
+        # its cloud misses: StocsOptions.touch_points).
+        assert r["success"] == "true", r
+        assert float(r["widest_loaded_gap_m"]) <= 5e-5, r
         assert float(r["penetration_m"]) <= 1e-3
         assert (out / "results" / f"{r['task']}_TAMVO+SD+TS.npz").is_file()
         assert (out / "results" / f"{r['task']}_TAMVO+SD+TS.json").is_file()
@@ -431,8 +428,9 @@ def test_plane_drug_reaches_true_contact_after_a_tight_restart(paper_tasks):
     assert cert["friction"] > 2 * (cert["distance"] + cert["equality"]), cert
     # Recomputed here, not read from the check: at every step the loaded points touch.
     env, weight = p.problem.environment, p.problem.weight
+    cloud = np.vstack([p.points, r.refined_points])  # with the touch points
     for pose, idx, forces in zip(r.poses, r.contact_indices, r.contact_forces):
-        world = p.points[idx] @ pose.rotation.T + pose.translation
+        world = cloud[idx] @ pose.rotation.T + pose.translation
         loaded = np.linalg.norm(forces, axis=1) > 1e-2 * weight
         assert loaded.any()
         assert np.all(env.distance(world[loaded]) <= LOADED_GAP_TOLERANCE)
@@ -442,14 +440,20 @@ def test_plane_drug_reaches_true_contact_after_a_tight_restart(paper_tasks):
 
 @needs_paper
 def test_a_plan_with_forces_across_millimetres_is_not_restarted(paper_tasks):
-    """plane_sphere cannot rest at its start in true contact (tools/check_rest_poses.py):
-    its relaxed plan carries load across more than the 1 mm penetration tolerance, so the
-    tight restart does not fire (nor its LP run)."""
+    """plane_sphere without its touch point (the pole vertex under the centre, which its
+    2,362-point cloud misses by 0.2 mm) cannot rest at its start in true contact
+    (tools/check_rest_poses.py): its relaxed plan carries load across more than the 1 mm
+    penetration tolerance, so the tight restart does not fire (nor its LP run). With the
+    touch point it rests on the pole, and the plan reaches true contact."""
+    from dataclasses import replace
+
     from stocs_pin.oracle import OracleKind
     from stocs_pin.stocs import solve
+    from stocs_pin.verify import LOADED_GAP_TOLERANCE
 
     p = paper_tasks["plane_sphere"]
-    r = solve(p.problem, p.points, p.stocs_options(OracleKind("TAMVO+SD+TS"), time_limit=120),
+    options = p.stocs_options(OracleKind("TAMVO+SD+TS"), time_limit=120)
+    r = solve(p.problem, p.points, replace(options, touch_points=False),
               object_mesh=p.task.mesh, environment_parts=p.task.environment_parts)
     assert not r.success and r.status == "check_failed"
     assert r.verification["widest_loaded_gap"] > 1e-3
@@ -457,3 +461,16 @@ def test_a_plan_with_forces_across_millimetres_is_not_restarted(paper_tasks):
     assert r.iterations[-1].sqp_status == "relaxed"
     assert all(log.qps[0].eps == pytest.approx(1e-2) for log in r.iterations if log.qps)
     assert all(log.tightening_certificate is None for log in r.iterations)
+
+    touched = solve(p.problem, p.points, options, object_mesh=p.task.mesh,
+                    environment_parts=p.task.environment_parts)
+    assert touched.success, touched.message
+    pole = p.problem.body.com - np.array([0.0, 0.0, 0.05])  # the sphere's radius is 5 cm
+    assert len(touched.refined_points) >= 1 and np.linalg.norm(touched.refined_points - pole, axis=1).min() < 1e-6
+    # Recomputed here: at the start, the load rests on the pole, in contact.
+    start, idx, forces = touched.poses[0], touched.contact_indices[0], touched.contact_forces[0]
+    cloud = np.vstack([p.points, touched.refined_points])
+    loaded = np.linalg.norm(forces, axis=1) > 1e-2 * p.problem.weight
+    world = cloud[idx[loaded]] @ start.rotation.T + start.translation
+    assert np.all(p.problem.environment.distance(world) <= LOADED_GAP_TOLERANCE)
+    assert np.linalg.norm(cloud[idx[loaded]] - pole, axis=1).min() < 1e-6

@@ -20,23 +20,11 @@ def solved():
     out = {}
     for name in TASKS:
         task = load_builtin(name)
-        out[name] = (task, solve(task.problem, task.points, stocs_options_for(task)))
+        out[name] = (task, solve_task(task))  # with the mesh, as users solve a task
     return out
 
 
-#: Built-in tasks on which the default homotopy does not reach true contact (issue 12).
-#: sphere_roll: at the start pose the cloud's lowest point lies 2.5 mm off the vertical
-#: through the centre, and no robot force in its cone balances the weight's moment about it
-#: alone; the three lowest points around the vertical lie 0, 50 and 54 um high, and
-#: levelling them takes a 0.018 rad tilt, more than the start tolerance (0.01 rad). So the
-#: start has no true-contact balance, the stage at eps 1e-4 stalls and the plan stops at
-#: 1e-2 ("relaxed"). Strict: a task that starts passing must be moved out.
-NOT_YET_IN_CONTACT = {"sphere_roll"}
-
-
-@pytest.mark.parametrize("name", [
-    pytest.param(n, marks=pytest.mark.xfail(strict=True, reason="issue 12: true contact not reached"))
-    if n in NOT_YET_IN_CONTACT else n for n in TASKS])
+@pytest.mark.parametrize("name", TASKS)
 def test_builtin_task_solves_and_the_physics_holds(solved, name):
     task, result = solved[name]
     assert result.success, result.message
@@ -57,7 +45,8 @@ def test_the_tilted_cylinder_walks_along_its_rim(solved):
     after another; recomputed from the poses and the cloud, not read from the check)."""
     task, result = solved["cylinder_rim_roll"]
     assert result.success, result.message
-    env, weight, cloud = task.problem.environment, task.problem.weight, task.points
+    env, weight = task.problem.environment, task.problem.weight
+    cloud = np.vstack([task.points, result.refined_points])  # the touch points too
     angles = []
     for pose, idx, forces in zip(result.poses, result.contact_indices, result.contact_forces):
         loaded = np.linalg.norm(forces, axis=1) > 1e-2 * weight
@@ -75,9 +64,9 @@ def test_a_converged_plan_that_fails_the_check_is_not_a_success():
     """box_push converges, but checked against a mesh 10 % larger than the cloud's, the
     object sinks into the table: solve() must call that a failure and say why."""
     task = load_builtin("box_push")
-    # Without the mesh refinement, which would otherwise try to lift the cloud onto the
-    # larger mesh's samples.
-    result = solve(task.problem, task.points, stocs_options_for(task, mesh_refinement=0.0),
+    # Without the mesh refinement and the touch points, which would otherwise lift the
+    # cloud onto the larger mesh's samples and vertices.
+    result = solve(task.problem, task.points, stocs_options_for(task, mesh_refinement=0.0, touch_points=False),
                    object_mesh=task.mesh.scaled(1.1), environment_parts=task.environment_parts)
     assert not result.success
     assert result.status == CHECK_FAILED
@@ -249,7 +238,8 @@ def test_mesh_refinement_catches_what_a_sparse_cloud_misses():
     # About the mesh refinement, not contact quality: the loose relaxation (issue 12: the
     # default homotopy does not reach true contact on box_pivot yet).
     loose = dict(sqp=SQPOptions(scholtes=PAPER_SCHOLTES), loaded_gap_tolerance=float("inf"))
-    plain = solve(task.problem, sparse, stocs_options_for(task, mesh_refinement=0.0, **loose), **kwargs)
+    plain = solve(task.problem, sparse, stocs_options_for(task, mesh_refinement=0.0, touch_points=False, **loose),
+                  **kwargs)
     assert plain.verification["mesh_penetration"] > 1e-3, plain.verification["mesh_penetration"]
     assert not plain.success
     options = stocs_options_for(task, **loose)
@@ -265,6 +255,68 @@ def test_mesh_refinement_catches_what_a_sparse_cloud_misses():
                     environment_parts=task.environment_parts)
     assert physics.passes(), physics.failures()
     assert physics.mesh.max_penetration <= 1e-3
+
+
+def _vertex_and_cloud_gaps(problem, vertices, cloud, pose):
+    """Exact distances of every mesh vertex and the smallest of the cloud at ``pose``."""
+    phi_v = problem.environment.evaluate_exact(vertices @ pose.rotation.T + pose.translation)[0]
+    phi_c = problem.environment.evaluate_exact(cloud @ pose.rotation.T + pose.translation)[0]
+    return phi_v, float(phi_c.min())
+
+
+def test_touch_points_are_the_vertices_a_sphere_rests_on():
+    """sphere_roll: its 3.5 mm cloud misses the icosphere's lowest vertex, the pole under
+    the centre, at the start. The touch points are mesh vertices within the loaded-gap band
+    of the closest vertex, at a pose where the cloud comes no closer (recomputed here over
+    every vertex, without the broad phase), and they include the pole. box_push's cloud
+    touches at both poses: none."""
+    from stocs_pin.oracle import ClosestPoints
+    from stocs_pin.stocs import touch_points
+    from stocs_pin.verify import LOADED_GAP_TOLERANCE as band
+
+    task = load_builtin("sphere_roll")
+    p, V = task.problem, task.mesh.vertices
+    got = touch_points(p, V, ClosestPoints(task.points, p.environment), band)
+    assert len(got) >= 1
+    assert np.all(np.linalg.norm(V[None] - got[:, None], axis=2).min(axis=1) == 0)  # vertices
+    pole = p.body.com - np.array([0.0, 0.0, 0.05])
+    assert np.linalg.norm(got - pole, axis=1).min() < 1e-6
+    gaps = [_vertex_and_cloud_gaps(p, V, task.points, pose) for pose in (p.start, p.goal)]
+    for g in got:
+        j = np.flatnonzero(np.all(V == g, axis=1))[0]
+        assert any(phi[j] <= phi.min() + band and cloud_min > phi.min() + band for phi, cloud_min in gaps)
+
+    box = load_builtin("box_push")
+    assert len(touch_points(box.problem, box.mesh.vertices, ClosestPoints(box.points, box.problem.environment),
+                            band)) == 0
+
+
+def test_touch_points_keep_the_support_polygon():
+    """box_push with a cloud of its upper half only: at the start and the goal the box rests
+    on its bottom face, which no cloud point reaches; the touch points are that face's four
+    corners, and the solve from this cloud rests on them in true contact."""
+    from stocs_pin.oracle import ClosestPoints
+    from stocs_pin.stocs import touch_points
+    from stocs_pin.verify import LOADED_GAP_TOLERANCE as band
+
+    task = load_builtin("box_push")
+    p, V = task.problem, task.mesh.vertices
+    upper = task.points[task.points[:, 2] > p.body.com[2]]
+    got = touch_points(p, V, ClosestPoints(upper, p.environment), band)
+    bottom = V[V[:, 2] < V[:, 2].min() + 1e-9]
+    assert len(bottom) == 4 and len(got) == 4
+    assert np.allclose(np.sort(got, axis=0), np.sort(bottom, axis=0))
+
+    options = stocs_options_for(task)
+    r = solve(p, upper, options, object_mesh=task.mesh, environment_parts=task.environment_parts)
+    assert r.success, r.message
+    assert np.allclose(np.sort(r.refined_points, axis=0), np.sort(bottom, axis=0))
+    physics = check(p, r, upper, options, mesh=task.mesh, environment_parts=task.environment_parts)
+    assert physics.failures() == [], physics.report()
+    # The load rides on the corners (indices past the given cloud) at every step.
+    for idx, forces in zip(r.contact_indices, r.contact_forces):
+        loaded = np.linalg.norm(forces, axis=1) > 1e-2 * p.weight
+        assert loaded.any() and np.all(idx[loaded] >= len(upper))
 
 
 def test_a_relaxed_solve_stopped_by_the_budget_resumes_at_its_relaxation(monkeypatch):

@@ -67,6 +67,8 @@ def variants():
         ("deep_candidates = False", {}, lambda o: replace(o, deep_candidates=False)),
         # Found on plane_drug (a paper task, not among these).
         ("tight_restart = False", {}, lambda o: replace(o, tight_restart=False)),
+        # Found on plane_sphere and sphere_roll (neither among these).
+        ("touch_points = False", {}, lambda o: replace(o, touch_points=False)),
     ]
 
 
@@ -91,7 +93,10 @@ def main(argv=None) -> int:
             for name, task in tasks.items():
                 options = transform(stocs_options_for(task))
                 t0 = time.perf_counter()
-                result = solve(task.problem, task.points, options)
+                # As solve_task: with the object mesh (touch points, mesh refinement, the
+                # mesh-level check).
+                result = solve(task.problem, task.points, options, object_mesh=task.mesh,
+                               environment_parts=task.environment_parts)
                 elapsed = time.perf_counter() - t0
                 n_qp = sum(i.sqp_iterations for i in result.iterations)
                 ok += result.success

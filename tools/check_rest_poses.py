@@ -15,7 +15,7 @@ The default band is the true-contact goal of a successful plan (``LOADED_GAP_TOL
 0.05 mm: forces only where the object touches); ``--band 3e-4`` is what the paper's
 relaxation (complementarity 1e-4 with forces ~0.3 N) accepts.
 
-    python tools/check_rest_poses.py [--tasks plane_koala,sphere_roll] [--band 5e-5] [--grid 5]
+    python tools/check_rest_poses.py [--tasks plane_koala,sphere_roll] [--band 5e-5] [--grid 5] [--vertices]
 
 ``--tasks`` takes paper task names and built-in task names (default: every paper task).
 
@@ -83,6 +83,9 @@ def main(argv=None) -> int:
                         help=f"largest distance of a contact point, m (default {LOADED_GAP_TOLERANCE:g}: "
                              "the true-contact goal; 3e-4 is what the paper's relaxation accepts)")
     parser.add_argument("--grid", type=int, default=5, help="rotations per axis inside the relaxation (default 5)")
+    parser.add_argument("--vertices", action="store_true",
+                        help="add the object mesh's vertices to the cloud (a superset of the solver's touch "
+                             "points, StocsOptions.touch_points)")
     args = parser.parse_args(argv)
     if not args.band > 0 or args.grid < 1:
         print("check_rest_poses: error: --band must be > 0 and --grid >= 1", file=sys.stderr)
@@ -101,12 +104,13 @@ def main(argv=None) -> int:
     print(f"{'task':15s} {'pose':5s} {'weight N':>8s} {'at file rotation':>17s} {'best in relaxation':>19s}  points")
     for name, (task, stand_in) in tasks.items():
         pb = task.problem
+        cloud = np.vstack([task.points, task.mesh.vertices]) if args.vertices else task.points
         for label, pose, tol in (("start", pb.start, pb.start_tolerance), ("goal", pb.goal, pb.goal_tolerance)):
-            r0, n0 = rest_residual(pb, task.points, pose.rotation, pose.translation, args.band)
+            r0, n0 = rest_residual(pb, cloud, pose.rotation, pose.translation, args.band)
             g = np.linspace(-tol, tol, args.grid)
             best, best_n = r0, n0
             for w in itertools.product(g, g, g):  # a few hundred LPs at most
-                r, n = rest_residual(pb, task.points, pose.rotation @ pin.exp3(np.array(w)), pose.translation, args.band)
+                r, n = rest_residual(pb, cloud, pose.rotation @ pin.exp3(np.array(w)), pose.translation, args.band)
                 if r < best:
                     best, best_n = r, n
             mark = " †" if stand_in else ""
