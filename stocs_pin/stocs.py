@@ -438,8 +438,8 @@ def solve(
             cloud = np.vstack([cloud, touching])
             closest = ClosestPoints(cloud, problem.environment)
             if opts.verbose:
-                log.info("      touch points: %d mesh vertice(s) the cloud misses at the start and goal",
-                         len(touching))
+                log.info("      %d touch point(s): mesh vertices the object rests on at the start or goal, "
+                         "which the cloud misses", len(touching))
     refine = _MeshRefinement(object_mesh, problem.environment, opts) \
         if object_mesh is not None and opts.mesh_refinement > 0 else None
     T = problem.n_steps

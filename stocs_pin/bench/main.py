@@ -96,7 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="run only the paper's Alg. 1 as published (no support points for "
                              "infeasible inner solves, no hand-back on sinking, the paper's "
                              "uniqueness rule for deep points, no resuming of a relaxed solve "
-                             "the QP budget stopped): --loops paper")
+                             "the QP budget stopped, no tight restart, the cloud as given: no "
+                             "touch points): --loops paper")
     parser.add_argument("--points", choices=POINT_COUNT_RULES, default="paper",
                         help="cloud size: 'paper' (default) the paper's point count of each task, "
                              "so that both implementations solve problems of the same size; "
@@ -289,11 +290,13 @@ def bench_main(argv=None) -> int:
         "",
         "Outer loops: " + "; ".join(
             ("the paper's Alg. 1 as published (`--paper-loop`: no support points, no hand-back on "
-             "sinking, uniqueness also for deep points, a relaxed solve ends the loop)") if lp == "paper" else
+             "sinking, uniqueness also for deep points, a relaxed solve ends the loop, the cloud as "
+             "given)") if lp == "paper" else
             ("stocs_pin's (support points for locally infeasible inner solves, hand-back to the "
              "oracle when a step sinks the cloud > 1 cm, points deeper than 1 mm added despite "
              "uniqueness, a relaxed solve stopped by the QP budget resumed, a relaxed plan that "
-             "slid where it must not restarted once at the tighter relaxation)") for lp in loops) + ".",
+             "slid where it must not restarted once at the tighter relaxation, the mesh vertices "
+             "the object rests on at the start and goal added where the cloud misses them)") for lp in loops) + ".",
         "",
     ]
     printed = []

@@ -44,11 +44,12 @@ __all__ = ["LOOPS", "PAPER_LOOP", "Job", "RunChannel", "backstop", "read_channel
 log = logging.getLogger("stocs_pin.bench")
 
 #: The outer loops: ``"stocs_pin"`` (ours: support points for locally infeasible inner
-#: solves and the hand-back on sinking) and ``"paper"`` (Alg. 1 as published).
+#: solves, the hand-back on sinking, the touch points, ...: the overrides below) and
+#: ``"paper"`` (Alg. 1 as published).
 LOOPS = ("stocs_pin", "paper")
 #: The StocsOptions overrides that make our loop the paper's Alg. 1.
 PAPER_LOOP = {"support_points": 0, "exchange_penetration": float("inf"), "deep_candidates": False,
-              "resume_relaxed": False, "tight_restart": False}
+              "resume_relaxed": False, "tight_restart": False, "touch_points": False}
 CHANNEL_DIR = "channel"
 
 _TASKS: dict[str, PaperTask] = {}  # read by the worker processes (fork)
