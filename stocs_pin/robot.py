@@ -1669,7 +1669,8 @@ def replan_for_robot(
         limits.append(current.copy())
         problem = replace(task.problem, robot_force_limit=current)
         rounds += 1
-        result = solve(problem, task.points, stocs_options)
+        result = solve(problem, task.points, stocs_options, object_mesh=task.mesh,
+                       environment_parts=task.environment_parts)  # as solve_task
         if not result.success:
             return outcome(
                 False,

@@ -180,8 +180,9 @@ ELASTIC_RETRY_RATIO = 0.5
 #: During an elastic run, the plain QP is retried only when no index point is deeper
 #: inside the environment than this fraction of the object's size (its length scale).
 #: On plane_koala, retries with index points 1-5 mm deep all failed and those at most
-#: 0.1 mm deep solved (the object is 0.25 m across). Held out (``tools/check_constants.py``:
-#: the six mesh-environment tasks and box_step, made after it was tuned): with the gate
+#: 0.1 mm deep solved (the object is 0.25 m across). Held out (``tools/check_constants.py``
+#: as of 2026-12-16, solving without the object mesh: the six mesh-environment tasks and
+#: box_step, made after it was tuned): with the gate
 #: 49 QPs / 15.6 s, without it 53 / 18.1 s, all solved.
 PLAIN_RETRY_DEPTH = 1e-3
 

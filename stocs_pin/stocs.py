@@ -80,8 +80,9 @@ class StocsOptions:
             inner solve runs its budget); from a start deeper than this, once the index
             points are within ``penetration_tolerance`` (:func:`sinking_test`). Not
             applied when the oracle added nothing. Tuned on plane_koala (176 s -> 41 s; without
-            it the koala sank 11 cm); held out (``tools/check_constants.py``: the mesh tasks
-            and box_step) it does not help: all solve either way, 49 QPs / 15.6 s with it,
+            it the koala sank 11 cm); held out (``tools/check_constants.py`` as of
+            2026-12-16, solving without the object mesh: the mesh tasks and box_step) it
+            does not help: all solve either way, 49 QPs / 15.6 s with it,
             44 / 13.9 s without (the former book_wall_pivot 4 outer iterations instead of 2). Kept for
             the deep sinking it prevents; the mesh tasks never sink that deep.
             Default 1e-2.
@@ -106,15 +107,15 @@ class StocsOptions:
             distance) gets that sample as a new index point, appended to the cloud
             (``StocsResult.refined_points``), and the loop goes on. 0 disables. Default 1e-3.
         touch_points: if :func:`solve` is given the object mesh, the mesh vertices on which
-            the object rests at the start and the goal (those within
-            ``loaded_gap_tolerance`` of the mesh's closest vertex there; at most
-            :data:`MAX_TOUCH_POINTS` per pose, the extreme ones) join the cloud before the
-            first oracle call, when the cloud comes no closer to the environment there than
-            that (:func:`touch_points`; ``StocsResult.refined_points``). The start and goal
-            are fixed and static, so the object must rest there on its true support: a
-            sphere sampled every 3.5 mm misses its lowest point by 0.2 mm, and no cloud
-            point under its centre can carry it (plane_sphere, sphere_roll). False: the
-            cloud as given. Default True.
+            the object rests at the start and the goal (per environment part it touches,
+            those within ``loaded_gap_tolerance`` of its closest vertex, or 5e-5 m when
+            that is ``inf``; at most :data:`MAX_TOUCH_POINTS`, spread over the support
+            polygon) join the cloud before the first oracle call, where the cloud comes no
+            closer to that part than that (:func:`touch_vertices`;
+            ``StocsResult.refined_points``). The start and goal are fixed and static, so
+            the object must rest there on its true support: a sphere sampled every 3.6 mm
+            misses its lowest point by 0.2 mm, and no cloud point under its centre can
+            carry it (plane_sphere, sphere_roll). False: the cloud as given. Default True.
         deep_candidates: the closest point of a step that penetrates deeper than
             ``penetration_tolerance`` joins the step's index set even within
             ``oracle.uniqueness`` of an index point: that point evidently does not keep it
@@ -231,10 +232,10 @@ class StocsResult:
     twists: np.ndarray  # (T, 6)
     robot_points: np.ndarray  # (T, n_r, 3) world
     robot_forces: np.ndarray  # (T, n_r, 3) world
-    contact_indices: list[np.ndarray]  # per step: cloud indices of the index set
+    contact_indices: list[np.ndarray]  # per step: indices into solver_cloud() of the index set
     contact_points: list[np.ndarray]  # per step (n_t, 3) world points of the index set
     contact_forces: list[np.ndarray]  # per step (n_t, 3) world forces
-    index_history: list[list[np.ndarray]]  # per outer iteration, per step, cloud indices
+    index_history: list[list[np.ndarray]]  # per outer iteration, per step, indices into solver_cloud()
     iterations: list[OuterIterationLog]
     penetration: float
     complementarity: float
@@ -254,7 +255,14 @@ class StocsResult:
     """Object-frame points appended to the given cloud: the touch points
     (:attr:`StocsOptions.touch_points`), then the mesh refinement's
     (:attr:`StocsOptions.mesh_refinement`); contact indices ``>= len(cloud)`` refer to
-    them: the solver's cloud is ``vstack([cloud, refined_points])``."""
+    them: the solver's cloud is ``vstack([cloud, refined_points])`` (:meth:`solver_cloud`)."""
+
+    def solver_cloud(self, cloud: np.ndarray) -> np.ndarray:
+        """The cloud the solver planned with, given the one it was given (object frame):
+        ``cloud`` followed by :attr:`refined_points`. Contact and index-history indices
+        refer to it."""
+        cloud = np.asarray(cloud, dtype=np.float64).reshape(-1, 3)
+        return np.vstack([cloud, self.refined_points]) if len(self.refined_points) else cloud
 
     @property
     def poses(self) -> list[pin.SE3]:
@@ -418,8 +426,10 @@ def solve(
         cloud: the object's surface point cloud, (n, 3) in the object frame.
         options: settings (default :class:`StocsOptions`).
         object_mesh, environment_parts: the object mesh (object frame) and the task's
-            environment parts (:attr:`stocs_pin.tasks.Task.environment_parts`); with both,
-            the check includes the exact Coal mesh-level penetration.
+            environment parts (:attr:`stocs_pin.tasks.Task.environment_parts`). The mesh
+            alone turns on the touch points and the mesh refinement
+            (:attr:`StocsOptions.touch_points`, :attr:`StocsOptions.mesh_refinement`);
+            with both, the check includes the exact Coal mesh-level penetration.
         progress: called after each outer iteration with its log and the iteration cap
             (e.g. :func:`stocs_pin.progress.solve_progress`, a progress bar).
     """
@@ -433,7 +443,8 @@ def solve(
     n_given = len(cloud)
     closest = ClosestPoints(cloud, problem.environment)
     if opts.touch_points and object_mesh is not None:
-        touching = touch_points(problem, object_mesh.vertices, closest, opts.loaded_gap_tolerance)
+        band = opts.loaded_gap_tolerance if np.isfinite(opts.loaded_gap_tolerance) else LOADED_GAP_TOLERANCE
+        touching = touch_vertices(problem, object_mesh.vertices, cloud, band)
         if len(touching):
             cloud = np.vstack([cloud, touching])
             closest = ClosestPoints(cloud, problem.environment)
@@ -607,44 +618,88 @@ def _contacts(problem: TrajectoryProblem, cloud: np.ndarray, index_sets, contact
     return out
 
 
-#: Touch points kept per pose at most (:func:`touch_points`).
+#: Touch points kept per pose and environment part at most (:func:`touch_vertices`).
 MAX_TOUCH_POINTS = 8
-#: Vertices whose grid distance is this close to the smallest one get an exact distance, m
-#: (a margin over the grid's interpolation error, a fraction of its cell).
-_TOUCH_BROAD_PHASE = 5e-3
 
 
-def touch_points(problem: TrajectoryProblem, vertices: np.ndarray, closest: ClosestPoints,
-                 band: float) -> np.ndarray:
+def _grid_error(environment) -> float:
+    """Bound on the grid's distance error, m: the trilinear grid errs by up to a quarter
+    cell at concave edges (README, Mesh environments); half a cell, and at least 1 mm."""
+    return max(1e-3, 0.5 * float(getattr(environment, "resolution", 0.0) or 0.0))
+
+
+def _near_minimum(environment, world: np.ndarray) -> np.ndarray:
+    """Indices of the points of ``world`` whose grid distance lies within the grid's error
+    of the smallest one: the broad phase before exact distances."""
+    coarse = environment.distance(world)
+    if not len(coarse) or not np.isfinite(coarse).any():
+        return np.zeros(0, dtype=np.int64)
+    return np.flatnonzero(coarse <= np.nanmin(coarse) + 2.0 * _grid_error(environment))
+
+
+def _comes_within(part, environment, world: np.ndarray, threshold: float) -> bool:
+    """Does some point of ``world`` lie within ``threshold`` (m, exact distance) of
+    ``part``? Exact distances in chunks of 64 in the order of the grid's, until one is
+    found or the grid puts the rest beyond its error: usually one chunk."""
+    coarse = environment.distance(world)
+    order = np.argsort(coarse)
+    limit = threshold + 2.0 * _grid_error(environment)
+    for first in range(0, len(order), 64):
+        chunk = order[first : first + 64]
+        if not coarse[chunk[0]] <= limit:
+            return False
+        if np.nanmin(part.evaluate_exact(world[chunk])[0]) <= threshold:
+            return True
+    return False
+
+
+def _farthest_spread(points: np.ndarray, first: int, count: int) -> np.ndarray:
+    """``count`` indices into ``points`` by a greedy farthest-point order from ``first``."""
+    chosen = [first]
+    spread = np.linalg.norm(points - points[first], axis=1)
+    while len(chosen) < min(count, len(points)) and spread.max() > 0:
+        chosen.append(int(np.argmax(spread)))
+        spread = np.minimum(spread, np.linalg.norm(points - points[chosen[-1]], axis=1))
+    return np.asarray(chosen, dtype=np.int64)
+
+
+def touch_vertices(problem: TrajectoryProblem, vertices: np.ndarray, cloud: np.ndarray,
+                   band: float) -> np.ndarray:
     """Object-frame mesh vertices on which the object rests at the start and the goal,
-    where the cloud (``closest``) does not reach them: ``(m, 3)``, possibly empty.
+    where the ``cloud`` (object frame) does not reach them: ``(m, 3)``, possibly empty
+    (:attr:`StocsOptions.touch_points`).
 
-    At each of the two poses, the vertices within ``band`` (m) of the closest vertex by
-    exact distance, if the cloud's closest point lies more than ``band`` farther. Where
-    more than :data:`MAX_TOUCH_POINTS` touch, those farthest apart in the tangent plane
-    are kept (a greedy farthest-point order from the closest vertex), since the support
-    polygon is what balance needs.
+    At each of the two poses and for each environment part the object touches (its
+    closest vertex within ``band`` (m) of the closest vertex to the whole environment, or
+    of zero when that one penetrates): the vertices within ``band`` of the part's closest
+    vertex, if the cloud's closest point to that part lies more than ``band`` farther.
+    Distances are exact (``evaluate_exact``), the grid being the broad phase. Where more
+    than :data:`MAX_TOUCH_POINTS` touch a part, a greedy farthest-point order in its
+    tangent plane, from its closest vertex, picks them: balance needs the support polygon.
     """
-    vertices = np.asarray(vertices, dtype=np.float64)
+    vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    cloud = np.asarray(cloud, dtype=np.float64).reshape(-1, 3)
     env, out = problem.environment, []
+    parts = env.contact_parts
     for pose in (problem.start, problem.goal):
         R, x = pose.rotation, pose.translation
-        cloud_min = float(closest(R[None], x[None])[0][0])
-        world = vertices @ R.T + x
-        coarse = env.distance(world)
-        near = np.flatnonzero(coarse <= coarse.min() + _TOUCH_BROAD_PHASE)
-        phi, grad = env.evaluate_exact(world[near])
-        if not cloud_min > phi.min() + band:
+        world_v, world_c = vertices @ R.T + x, cloud @ R.T + x
+        near_v = _near_minimum(env, world_v)
+        if not len(near_v):
             continue
-        touching = near[phi <= phi.min() + band]
-        normal = grad[np.argmin(phi)] / max(np.linalg.norm(grad[np.argmin(phi)]), 1e-12)
-        flat = world[touching] - np.outer(world[touching] @ normal, normal)
-        chosen = [int(np.argmin(phi[phi <= phi.min() + band]))]
-        spread = np.linalg.norm(flat - flat[chosen[0]], axis=1)
-        while len(chosen) < min(MAX_TOUCH_POINTS, len(touching)) and spread.max() > 0:
-            chosen.append(int(np.argmax(spread)))
-            spread = np.minimum(spread, np.linalg.norm(flat - flat[chosen[-1]], axis=1))
-        out.append(vertices[touching[chosen]])
+        touched = max(float(np.nanmin(env.evaluate_exact(world_v[near_v])[0])), 0.0) + band
+        for part in parts:
+            phi, grad = part.evaluate_exact(world_v[near_v])
+            if not np.isfinite(phi).any() or np.nanmin(phi) > touched:
+                continue  # this part is not where the object rests
+            lowest = float(np.nanmin(phi))
+            if _comes_within(part, env, world_c, lowest + band):
+                continue  # the cloud touches this part as closely
+            touching = np.flatnonzero(phi <= lowest + band)
+            first = int(np.argmin(phi[touching]))
+            normal = grad[touching[first]] / max(np.linalg.norm(grad[touching[first]]), 1e-12)
+            flat = world_v[near_v[touching]] - np.outer(world_v[near_v[touching]] @ normal, normal)
+            out.append(vertices[near_v[touching[_farthest_spread(flat, first, MAX_TOUCH_POINTS)]]])
     return np.unique(np.vstack(out), axis=0) if out else np.zeros((0, 3))
 
 

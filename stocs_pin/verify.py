@@ -645,7 +645,7 @@ def check(problem: TrajectoryProblem, result, cloud: np.ndarray, options=None, *
     tol = tolerances if tolerances is not None else Tolerances.from_options(problem, options)
     cloud = np.asarray(cloud, dtype=np.float64)
     refined = np.asarray(getattr(result, "refined_points", np.zeros((0, 3))), dtype=np.float64).reshape(-1, 3)
-    if len(refined):  # the solver's cloud: the given one and the mesh refinement's points
+    if len(refined):  # the solver's cloud: the given one, the touch points and the mesh refinement's
         cloud = np.vstack([cloud, refined])
     pose_array = np.asarray(result.pose_array, dtype=np.float64)
     T = len(pose_array)

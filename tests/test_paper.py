@@ -443,18 +443,15 @@ def test_a_plan_with_forces_across_millimetres_is_not_restarted(paper_tasks):
     """plane_sphere without its touch point (the pole vertex under the centre, which its
     2,362-point cloud misses by 0.2 mm) cannot rest at its start in true contact
     (tools/check_rest_poses.py): its relaxed plan carries load across more than the 1 mm
-    penetration tolerance, so the tight restart does not fire (nor its LP run). With the
-    touch point it rests on the pole, and the plan reaches true contact."""
+    penetration tolerance, so the tight restart does not fire (nor its LP run)."""
     from dataclasses import replace
 
     from stocs_pin.oracle import OracleKind
     from stocs_pin.stocs import solve
-    from stocs_pin.verify import LOADED_GAP_TOLERANCE
 
     p = paper_tasks["plane_sphere"]
-    options = p.stocs_options(OracleKind("TAMVO+SD+TS"), time_limit=120)
-    r = solve(p.problem, p.points, replace(options, touch_points=False),
-              object_mesh=p.task.mesh, environment_parts=p.task.environment_parts)
+    options = replace(p.stocs_options(OracleKind("TAMVO+SD+TS"), time_limit=120), touch_points=False)
+    r = solve(p.problem, p.points, options, object_mesh=p.task.mesh, environment_parts=p.task.environment_parts)
     assert not r.success and r.status == "check_failed"
     assert r.verification["widest_loaded_gap"] > 1e-3
     # Its last inner solve ended relaxed (not for want of QPs): the rule was considered.
@@ -462,14 +459,24 @@ def test_a_plan_with_forces_across_millimetres_is_not_restarted(paper_tasks):
     assert all(log.qps[0].eps == pytest.approx(1e-2) for log in r.iterations if log.qps)
     assert all(log.tightening_certificate is None for log in r.iterations)
 
-    touched = solve(p.problem, p.points, options, object_mesh=p.task.mesh,
-                    environment_parts=p.task.environment_parts)
+
+@needs_paper
+def test_plane_sphere_rests_on_its_touch_point_in_true_contact(paper_tasks):
+    """With its touch point (StocsOptions.touch_points, the default) plane_sphere rests on
+    the pole at the start, and the plan reaches true contact."""
+    from stocs_pin.oracle import OracleKind
+    from stocs_pin.stocs import solve
+    from stocs_pin.verify import LOADED_GAP_TOLERANCE
+
+    p = paper_tasks["plane_sphere"]
+    touched = solve(p.problem, p.points, p.stocs_options(OracleKind("TAMVO+SD+TS"), time_limit=120),
+                    object_mesh=p.task.mesh, environment_parts=p.task.environment_parts)
     assert touched.success, touched.message
     pole = p.problem.body.com - np.array([0.0, 0.0, 0.05])  # the sphere's radius is 5 cm
     assert len(touched.refined_points) >= 1 and np.linalg.norm(touched.refined_points - pole, axis=1).min() < 1e-6
     # Recomputed here: at the start, the load rests on the pole, in contact.
     start, idx, forces = touched.poses[0], touched.contact_indices[0], touched.contact_forces[0]
-    cloud = np.vstack([p.points, touched.refined_points])
+    cloud = touched.solver_cloud(p.points)
     loaded = np.linalg.norm(forces, axis=1) > 1e-2 * p.problem.weight
     world = cloud[idx[loaded]] @ start.rotation.T + start.translation
     assert np.all(p.problem.environment.distance(world) <= LOADED_GAP_TOLERANCE)

@@ -41,9 +41,9 @@ from stocs_pin.tasks import EnvironmentPart, TaskError, load_builtin, load_task
 
 def loose_options(task):
     """These tests are about the arm, not about contact quality: the plans use the single
-    loose relaxation (PAPER_SCHOLTES, no loaded-gap goal), because the default homotopy does
-    not reach true contact on box_pivot, sphere_roll and blob_pivot yet (test_homotopy.py
-    and test_stocs.py test that goal)."""
+    loose relaxation (PAPER_SCHOLTES, no loaded-gap goal). It was chosen when the default
+    homotopy did not reach true contact on box_pivot, sphere_roll and blob_pivot; all three
+    do now, and test_homotopy.py and test_stocs.py test that goal."""
     return stocs_options_for(task, verbose=False, sqp=SQPOptions(scholtes=PAPER_SCHOLTES),
                              loaded_gap_tolerance=math.inf)
 

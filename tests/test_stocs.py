@@ -33,7 +33,7 @@ def test_builtin_task_solves_and_the_physics_holds(solved, name):
     phys = check_task(task, result, stocs_options_for(task))
     assert phys.failures() == [], "\n".join(phys.report())
     assert phys.mesh is not None and phys.mesh.max_penetration <= stocs_options_for(task).penetration_tolerance
-    # solve() ran the same check (without the meshes) and recorded it.
+    # solve() ran the same check (with the meshes, as solve_task passes them) and recorded it.
     assert result.verification is not None and result.verification["failures"] == []
     # The solver's own report agrees with the independent check.
     assert result.penetration == pytest.approx(phys.penetration, abs=1e-9)
@@ -99,7 +99,7 @@ def test_index_sets_only_grow(solved):
 
 def test_deterministic(solved):
     task, first = solved["box_push"]
-    second = solve(task.problem, task.points, stocs_options_for(task))
+    second = solve_task(task)  # as the fixture solved it
     np.testing.assert_array_equal(first.pose_array, second.pose_array)
     for a, b in zip(first.contact_forces, second.contact_forces):
         np.testing.assert_array_equal(a, b)
@@ -270,13 +270,12 @@ def test_touch_points_are_the_vertices_a_sphere_rests_on():
     of the closest vertex, at a pose where the cloud comes no closer (recomputed here over
     every vertex, without the broad phase), and they include the pole. box_push's cloud
     touches at both poses: none."""
-    from stocs_pin.oracle import ClosestPoints
-    from stocs_pin.stocs import touch_points
+    from stocs_pin.stocs import touch_vertices
     from stocs_pin.verify import LOADED_GAP_TOLERANCE as band
 
     task = load_builtin("sphere_roll")
     p, V = task.problem, task.mesh.vertices
-    got = touch_points(p, V, ClosestPoints(task.points, p.environment), band)
+    got = touch_vertices(p, V, task.points, band)
     assert len(got) >= 1
     assert np.all(np.linalg.norm(V[None] - got[:, None], axis=2).min(axis=1) == 0)  # vertices
     pole = p.body.com - np.array([0.0, 0.0, 0.05])
@@ -287,22 +286,20 @@ def test_touch_points_are_the_vertices_a_sphere_rests_on():
         assert any(phi[j] <= phi.min() + band and cloud_min > phi.min() + band for phi, cloud_min in gaps)
 
     box = load_builtin("box_push")
-    assert len(touch_points(box.problem, box.mesh.vertices, ClosestPoints(box.points, box.problem.environment),
-                            band)) == 0
+    assert len(touch_vertices(box.problem, box.mesh.vertices, box.points, band)) == 0
 
 
 def test_touch_points_keep_the_support_polygon():
     """box_push with a cloud of its upper half only: at the start and the goal the box rests
     on its bottom face, which no cloud point reaches; the touch points are that face's four
     corners, and the solve from this cloud rests on them in true contact."""
-    from stocs_pin.oracle import ClosestPoints
-    from stocs_pin.stocs import touch_points
+    from stocs_pin.stocs import touch_vertices
     from stocs_pin.verify import LOADED_GAP_TOLERANCE as band
 
     task = load_builtin("box_push")
     p, V = task.problem, task.mesh.vertices
     upper = task.points[task.points[:, 2] > p.body.com[2]]
-    got = touch_points(p, V, ClosestPoints(upper, p.environment), band)
+    got = touch_vertices(p, V, upper, band)
     bottom = V[V[:, 2] < V[:, 2].min() + 1e-9]
     assert len(bottom) == 4 and len(got) == 4
     assert np.allclose(np.sort(got, axis=0), np.sort(bottom, axis=0))
@@ -317,6 +314,30 @@ def test_touch_points_keep_the_support_polygon():
     for idx, forces in zip(r.contact_indices, r.contact_forces):
         loaded = np.linalg.norm(forces, axis=1) > 1e-2 * p.weight
         assert loaded.any() and np.all(idx[loaded] >= len(upper))
+
+
+def test_touch_points_spread_over_a_face_of_many_vertices():
+    """A cylinder standing on its base: 49 base vertices touch (48 on the rim and the
+    centre), and a cloud of its upper half reaches none. At most MAX_TOUCH_POINTS are
+    kept, spread by the farthest-point order: well apart, all on the base, and around the
+    centre of mass, so that they can hold it."""
+    from scipy.spatial import Delaunay
+
+    from stocs_pin.stocs import MAX_TOUCH_POINTS, touch_vertices
+    from stocs_pin.verify import LOADED_GAP_TOLERANCE as band
+
+    cylinder = load_builtin("cylinder_wall")  # its mesh: axis along z, base at z = 0
+    V = cylinder.mesh.vertices
+    assert int(np.sum(V[:, 2] == 0.0)) == 49
+    upright = pin.SE3(np.eye(3), np.array([0.5, 0.5, 0.0]))
+    problem = replace(load_builtin("box_push").problem, start=upright, goal=upright)  # the plane z = 0
+    upper = cylinder.points[cylinder.points[:, 2] > 0.05]
+    got = touch_vertices(problem, V, upper, band)
+    assert len(got) == MAX_TOUCH_POINTS
+    assert np.all(got[:, 2] == 0.0)
+    gaps = np.linalg.norm(got[:, None, :2] - got[None, :, :2], axis=2) + np.eye(len(got))
+    assert gaps.min() > 0.02  # the rim's radius is 3 cm: the picks are spread, not bunched
+    assert Delaunay(got[:, :2]).find_simplex(cylinder.problem.body.com[None, :2])[0] >= 0
 
 
 def test_a_relaxed_solve_stopped_by_the_budget_resumes_at_its_relaxation(monkeypatch):

@@ -26,17 +26,20 @@ from stocs_pin.verify import check_task
 
 
 def cloud_penetration_per_step(task, result) -> np.ndarray:
-    """Deepest penetration of the task's cloud at each planned pose, m."""
+    """Deepest penetration of the solver's cloud (the task's and the result's refined
+    points) at each planned pose, m."""
     R = np.array([p.rotation for p in result.poses])
     x = np.array([p.translation for p in result.poses])
-    world = np.einsum("tij,nj->tni", R, task.points) + x[:, None]
+    world = np.einsum("tij,nj->tni", R, result.solver_cloud(task.points)) + x[:, None]
     phi = task.problem.environment.distance(world.reshape(-1, 3)).reshape(len(x), -1)
     return np.maximum(0.0, -phi.min(axis=1))
 
 
 def run(name: str, task, options) -> bool:
     t0 = time.perf_counter()
-    result = solve(task.problem, task.points, options)
+    # As solve_task: with the object mesh (touch points, mesh refinement).
+    result = solve(task.problem, task.points, options, object_mesh=task.mesh,
+                   environment_parts=task.environment_parts)
     t_solve = time.perf_counter() - t0
     t0 = time.perf_counter()
     physics = check_task(task, result, options)

@@ -60,10 +60,12 @@ def plot_forces(result, task=None):
 
 
 def clearance_per_step(result, task) -> np.ndarray:
-    """Smallest signed distance of the task's whole cloud at each step's pose, m."""
+    """Smallest signed distance of the solver's whole cloud (the task's, with the result's
+    refined points) at each step's pose, m."""
     R = np.array([p.rotation for p in result.poses])
     x = result.pose_array[:, :3]
-    world = np.einsum("tij,nj->tni", R, task.points) + x[:, None, :]
+    cloud = result.solver_cloud(task.points)
+    world = np.einsum("tij,nj->tni", R, cloud) + x[:, None, :]
     phi = task.problem.environment.distance(world.reshape(-1, 3)).reshape(len(x), -1)
     return phi.min(axis=1)
 

@@ -641,7 +641,7 @@ def scene_for_result(task, result, *, index_iteration: int | None = None, second
         k = int(index_iteration)
         if not 1 <= k <= len(result.index_history):
             raise ValueError(f"index_iteration must be in 1..{len(result.index_history)}, got {index_iteration!r}")
-        scene.add_index_points(task.points, result.index_history[k - 1], style)
+        scene.add_index_points(result.solver_cloud(task.points), result.index_history[k - 1], style)
     lo, hi = positions.min(axis=0), positions.max(axis=0)
     size = task.problem.body.size
     span = max(float(np.linalg.norm(hi - lo)), size)
