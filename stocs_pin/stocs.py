@@ -618,7 +618,9 @@ def _contacts(problem: TrajectoryProblem, cloud: np.ndarray, index_sets, contact
     return out
 
 
-#: Touch points kept per pose and environment part at most (:func:`touch_vertices`).
+#: Touch points kept per pose and environment part at most (:func:`touch_vertices`). Not
+#: tuned: a face's support polygon needs its corners (4 on a box), and 8 spread points of a
+#: polygonal rim surround its centre (tests/test_stocs.py, a standing cylinder's 49).
 MAX_TOUCH_POINTS = 8
 
 

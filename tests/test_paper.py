@@ -396,6 +396,27 @@ def test_paper_loop_is_recorded_and_not_mixed_on_resume(tiny_dir, tmp_path):
     assert "1 more reused with --resume" in (out / "tables.md").read_text()
 
 
+def test_resume_does_not_reuse_runs_of_other_code(tiny_dir, tmp_path, capsys):
+    """A journal row written by other code (another fingerprint: package source, point
+    rule, models folder) or by a bench that recorded none is run again, and the bench says
+    how many it left out."""
+    out = tmp_path / "fp"
+    args = ["--models", str(tiny_dir), "--out", str(out), "--oracles", "TAMVO+SD+TS"]
+    bench_main(args + ["-q"])
+    journal = out / "runs.jsonl"
+    row = json.loads(journal.read_text().splitlines()[0])
+    assert len(row["fingerprint"]) == 16
+    row["fingerprint"] = "0" * 16  # as if another version of the code had written it
+    journal.write_text(json.dumps(row) + "\n")
+    capsys.readouterr()
+    bench_main(args + ["--resume"])
+    printed = capsys.readouterr()
+    assert "1 recorded by other code, point counts or models: not reused" in printed.out + printed.err
+    assert "reused with --resume" not in (out / "tables.md").read_text()
+    rows = [json.loads(line) for line in journal.read_text().splitlines()]
+    assert rows[-1]["fingerprint"] != "0" * 16  # solved again, with this code's fingerprint
+
+
 @needs_paper
 def test_plane_drug_reaches_true_contact_after_a_tight_restart(paper_tasks):
     """The bottle rolls on its rim. Its homotopy from 1e-2 plans the rim sliding about 2 mm

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from ..oracle import OracleKind
+from ..provenance import git_commit
 from ..paper import (
     DEFAULT_MODELS_DIR,
     POINT_COUNT_RULES,
@@ -36,7 +37,7 @@ from .report import (
     write_csv,
     write_text,
 )
-from .runner import LOOPS, RUNS_JOURNAL, Job, reusable_rows, run_jobs
+from .runner import LOOPS, RUNS_JOURNAL, Job, reusable_rows, run_fingerprint, run_jobs
 
 __all__ = ["QUICK_TASKS", "bench_main", "build_parser"]
 
@@ -59,19 +60,10 @@ def _setup_logging(verbose: int, quiet: bool = False) -> None:
     console.setLevel(logging.ERROR if quiet else (logging.INFO if verbose else logging.WARNING))
 
 
-def _git_commit() -> str:
-    """``<commit>`` of the checkout (``+ local changes`` if dirty), read-only git calls."""
-    import subprocess
-
-    try:
-        head = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "--short", "HEAD"],
-                              capture_output=True, text=True, timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(REPO_ROOT), "status", "--porcelain",
-                                "--untracked-files=no"], capture_output=True, text=True,
-                               timeout=10, check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown commit"
-    return f"commit {head}" + (" + local changes" if dirty else "")
+def _code_line() -> str:
+    """``commit <hex>`` of the checkout (``+dirty`` with local changes), or "unknown commit"."""
+    commit = git_commit(REPO_ROOT)
+    return f"commit {commit[:12]}{'+dirty' if commit.endswith('+dirty') else ''}" if commit else "unknown commit"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -111,7 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
                              "killed if it overruns); default: none")
     parser.add_argument("--resume", action="store_true",
                         help=f"reuse the runs already recorded in OUT/{RUNS_JOURNAL} (same task, "
-                             "oracle and loop; compatible time limit) instead of solving them again")
+                             "oracle and loop; compatible time limit; the same package source, "
+                             "point-count rule and models folder) instead of solving them again")
     parser.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE,
                         help=f"reference implementation times (default {DEFAULT_REFERENCE})")
     parser.add_argument("--cache-dir", type=Path, default=None,
@@ -228,18 +221,21 @@ def bench_main(argv=None) -> int:
     order = {j.key: i for i, j in enumerate(jobs)}
     runs: list[dict] = []
     journal = out_dir / RUNS_JOURNAL
+    fingerprint = run_fingerprint(args.points, models)
     if args.resume:
-        previous = reusable_rows(journal, args.time_limit)
+        previous, other = reusable_rows(journal, args.time_limit, fingerprint)
         reused = [previous[j.key] for j in jobs if j.key in previous]
         jobs = [j for j in jobs if j.key not in previous]
         runs.extend(reused)
-        say(f"--resume: {len(reused)} runs reused from {journal}, {len(jobs)} to run", "")
+        say(f"--resume: {len(reused)} runs reused from {journal}, {len(jobs)} to run"
+            + (f" ({other} recorded by other code, point counts or models: not reused)" if other else ""), "")
     elif journal.exists():
         journal.unlink()
     n_total = len(runs) + len(jobs)
 
     def report(row):
         row["time_limit_s"] = args.time_limit
+        row["fingerprint"] = fingerprint
         runs.append(row)
         with journal.open("a") as f:  # one JSON line per finished run (for --resume)
             f.write(json.dumps({k: v for k, v in row.items() if k != "traceback"}) + "\n")
@@ -286,7 +282,7 @@ def bench_main(argv=None) -> int:
         f"({os.cpu_count()} cores, Python {platform.python_version()}), {args.jobs} worker "
         f"process(es), {len(jobs)} solves in {wall:.1f} s wall"
         f"{f' ({len(runs) - len(jobs)} more reused with --resume)' if len(runs) > len(jobs) else ''}"
-        f". Models: {Path(models).resolve()}. Code: {_git_commit()}.",
+        f". Models: {Path(models).resolve()}. Code: {_code_line()}.",
         "",
         "Outer loops: " + "; ".join(
             ("the paper's Alg. 1 as published (`--paper-loop`: no support points, no hand-back on "

@@ -361,20 +361,40 @@ def run_jobs(jobs: list[Job], n_workers: int, report, started=None) -> None:
 RUNS_JOURNAL = "runs.jsonl"
 
 
-def reusable_rows(journal: Path, time_limit: float | None) -> dict:
-    """Rows of a previous run's journal that ``--resume`` may reuse, by (task, oracle, loop).
+def run_fingerprint(point_count: str, models: str | Path) -> str:
+    """What a journal row must share with this run to be reused by ``--resume``: a digest
+    of the package's source files (a run of other code, committed or not, is not reused),
+    the point-count rule and the models folder. 16 hex digits."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    package = Path(__file__).resolve().parents[1]
+    for path in sorted(package.rglob("*.py")):  # some 40 files, read once per bench run
+        digest.update(path.relative_to(package).as_posix().encode())
+        digest.update(path.read_bytes())
+    digest.update(f"{point_count}|{Path(models).resolve()}".encode())
+    return digest.hexdigest()[:16]
+
+
+def reusable_rows(journal: Path, time_limit: float | None, fingerprint: str) -> tuple[dict, int]:
+    """Rows of a previous run's journal that ``--resume`` may reuse, by (task, oracle, loop),
+    and how many rows were left out because another code, point-count rule or models folder
+    wrote them (:func:`run_fingerprint`; rows of journals without one count as other).
 
     A finished run is reused if it fits the current time limit; a run stopped by a time
     limit only if that limit equals the current one. Rows of journals written before the
     loop was recorded count as ``stocs_pin``'s.
     """
-    out = {}
+    out, other = {}, 0
     if not journal.is_file():
-        return out
+        return out, other
     for line in journal.read_text().splitlines():
         try:
             row = json.loads(line)
         except json.JSONDecodeError:
+            continue
+        if row.get("fingerprint") != fingerprint:
+            other += 1
             continue
         row.setdefault("loop", "stocs_pin")
         limit = row.get("time_limit_s")
@@ -384,4 +404,4 @@ def reusable_rows(journal: Path, time_limit: float | None) -> dict:
             ok = time_limit is None or float(row.get("time_s") or 0.0) <= time_limit
         if ok:
             out[(row["task"], row["oracle"], row["loop"])] = row
-    return out
+    return out, other
