@@ -340,6 +340,28 @@ def test_touch_points_spread_over_a_face_of_many_vertices():
     assert Delaunay(got[:, :2]).find_simplex(cylinder.problem.body.com[None, :2])[0] >= 0
 
 
+def test_touch_points_per_environment_part():
+    """A cube on the floor against a wall (a union of two half-spaces, two contact parts),
+    with a cloud that touches the floor but lacks the samples of the face on the wall: the
+    touch points are that face's four corners, and none for the floor, which the cloud
+    touches as closely as the mesh."""
+    from stocs_pin.geometry.sdf import HalfSpace, Union
+    from stocs_pin.stocs import touch_vertices
+    from stocs_pin.verify import LOADED_GAP_TOLERANCE as band
+
+    box = load_builtin("box_push")  # a 5 cm cube, centred on its centre of mass
+    V, pts = box.mesh.vertices, box.points
+    wall = HalfSpace((0.0, -1.0, 0.0), -0.6)  # solid for y >= 0.6
+    pose = pin.SE3(np.eye(3), np.array([0.5, 0.575, 0.025]))  # on the floor, its +y face on the wall
+    problem = replace(box.problem, environment=Union([HalfSpace((0.0, 0.0, 1.0), 0.0), wall]),
+                      start=pose, goal=pose)
+    assert len(problem.environment.contact_parts) == 2
+    got = touch_vertices(problem, V, pts[pts[:, 1] < 0.02], band)
+    face = V[V[:, 1] > V[:, 1].max() - 1e-9]
+    assert len(face) == 4 and len(got) == 4
+    assert np.allclose(np.sort(got, axis=0), np.sort(face, axis=0))
+
+
 def test_a_relaxed_solve_stopped_by_the_budget_resumes_at_its_relaxation(monkeypatch):
     """With 2 QPs for the first inner solve, box_slope ends it relaxed at eps 1e-4
     (SQPResult out_of_budget): that is not the end of the loop, as a relaxed solve whose tighter stage
