@@ -51,6 +51,24 @@ def test_object_track_follows_the_planned_poses(box_push):
     np.testing.assert_allclose(dots, 1.0, atol=1e-9)
 
 
+def test_index_points_include_the_solvers_own_points(box_push):
+    """Index sets refer to the solver's cloud (the task's, then the result's refined points:
+    touch points, mesh refinement); the viewer draws a refined point at its place."""
+    import copy
+
+    task, result = box_push
+    result = copy.deepcopy(result)
+    extra = np.array([[0.0, 0.0, -0.03]])  # a point below the cube's bottom face
+    result.refined_points = extra
+    result.index_history[0][0] = np.array([len(task.points)])  # only that point at step 0
+    scene = scene_for_result(task, result, index_iteration=1)
+    scene.publish()
+    node = _node(scene, "object", "index_points", "step_000")
+    geometry = umsgpack.unpackb(node.object)["object"]["geometries"][0]
+    drawn = np.frombuffer(geometry["data"]["attributes"]["position"]["array"].data, dtype=np.float32)
+    np.testing.assert_allclose(drawn, extra.ravel(), atol=1e-7)  # object frame, moving with it
+
+
 def test_each_steps_contacts_are_visible_during_that_step_only(box_push):
     task, result = box_push
     scene = scene_for_result(task, result, index_iteration=1)
