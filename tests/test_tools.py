@@ -30,6 +30,27 @@ def test_rest_lp_holds_a_flat_box_and_not_one_on_its_edge(load_tool):
     assert np.isclose(tilted, m * 9.81 * d, rtol=1e-6)
 
 
+def test_rest_lp_counts_only_rests_within_the_position_bounds(load_tool):
+    """A cube lowered onto the plane from 0.3 m rests with its centre at half its side; with
+    a lower position bound above that height the solver cannot place it there."""
+    from dataclasses import replace
+
+    from stocs_pin.problem import Bounds
+
+    tool = load_tool("check_rest_poses")
+    side = 0.1
+    g = np.linspace(-side / 2, side / 2, 5)
+    cloud = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    body = RigidObject(0.5, [0, 0, 0], np.eye(3) * 0.5 * side**2 / 6, size=side)
+    pose = pin.SE3(np.eye(3), np.array([0, 0, 0.3]))
+    pb = TrajectoryProblem(HalfSpace(), body, None, pose, pose)
+    x = tool.rested_position(pb, cloud, np.eye(3), pose.translation)
+    np.testing.assert_allclose(x, [0, 0, side / 2], atol=1e-9)
+    assert tool.within_bounds(pb, x)
+    high = replace(pb, bounds=Bounds(position=np.array([[-1.0, -1.0, 0.06], [1.0, 1.0, 1.0]])))
+    assert not tool.within_bounds(high, x)
+
+
 def test_verify_plans_prints_cloud_and_mesh_penetration_per_step(load_tool, capsys):
     tool = load_tool("verify_plans")
     assert tool.main(["--builtin", "box_push"]) == 0

@@ -6,8 +6,10 @@ relaxation are tried; each is moved along world z until the cloud touches the
 environment, and a linear program asks whether friction-pyramid forces at the cloud
 points within ``--band`` of the environment, plus the robot contacts' pyramids, can
 cancel the weight (force and torque about the centre of mass). It prints the smallest
-l1 residual of that static balance, in N. A residual > 0 at every rotation means that
-pose cannot be reached at rest. At the start that makes the task infeasible: the first
+l1 residual of that static balance, in N, over the rotations whose rest lies within the
+task's position bounds (the solver keeps every step within them). A residual > 0 at every
+rotation suggests that pose cannot be reached at rest; the grid is evidence, not proof (a
+finer ``--grid`` can find a rest that a coarse one misses). At the start that makes the task infeasible: the first
 step of the quasi-dynamic model is static. At the goal a plan must still be moving there
 (the momentum terms allow it), which makes the task much harder.
 
@@ -41,15 +43,28 @@ from stocs_pin.verify import LOADED_GAP_TOLERANCE
 MAX_POINTS = 3000
 
 
-def rest_residual(problem, cloud: np.ndarray, rotation: np.ndarray, position: np.ndarray, band: float):
-    """``(l1 residual of static balance in N, number of contact points)`` at one pose."""
-    k = problem.friction_edges
-    x = position.copy()
-    for _ in range(50):  # move along z until the cloud touches (exact in one step on a plane)
+def rested_position(problem, cloud: np.ndarray, rotation: np.ndarray, position: np.ndarray) -> np.ndarray:
+    """``position`` moved along world z until the cloud touches (exact in one step on a plane)."""
+    x = np.array(position, dtype=float)
+    for _ in range(50):
         gap = problem.environment.distance(cloud @ rotation.T + x).min()
         if abs(gap) < 1e-6:
             break
         x[2] -= gap
+    return x
+
+
+def within_bounds(problem, position: np.ndarray) -> bool:
+    """Is ``position`` inside the task's position bounds (the solver's, at every step)?"""
+    lo, hi = np.asarray(problem.bounds.position, dtype=float)
+    return bool(np.all(position >= lo - 1e-12) and np.all(position <= hi + 1e-12))
+
+
+def rest_residual(problem, cloud: np.ndarray, rotation: np.ndarray, position: np.ndarray, band: float):
+    """``(l1 residual of static balance in N, number of contact points)`` at one pose,
+    moved along z until the cloud touches (:func:`rested_position`)."""
+    k = problem.friction_edges
+    x = rested_position(problem, cloud, rotation, position)
     world = cloud @ rotation.T + x
     phi, grad = problem.environment.evaluate(world)
     near = np.flatnonzero(phi < band)
@@ -106,15 +121,21 @@ def main(argv=None) -> int:
         pb = task.problem
         cloud = np.vstack([task.points, task.mesh.vertices]) if args.vertices else task.points
         for label, pose, tol in (("start", pb.start, pb.start_tolerance), ("goal", pb.goal, pb.goal_tolerance)):
-            r0, n0 = rest_residual(pb, cloud, pose.rotation, pose.translation, args.band)
+            r0, _ = rest_residual(pb, cloud, pose.rotation, pose.translation, args.band)
+            out0 = "" if within_bounds(pb, rested_position(pb, cloud, pose.rotation, pose.translation)) else "*"
             g = np.linspace(-tol, tol, args.grid)
-            best, best_n = r0, n0
+            best, best_n = np.inf, 0
             for w in itertools.product(g, g, g):  # a few hundred LPs at most
-                r, n = rest_residual(pb, cloud, pose.rotation @ pin.exp3(np.array(w)), pose.translation, args.band)
+                R = pose.rotation @ pin.exp3(np.array(w))
+                if not within_bounds(pb, rested_position(pb, cloud, R, pose.translation)):
+                    continue  # the solver's position bounds forbid this rest
+                r, n = rest_residual(pb, cloud, R, pose.translation, args.band)
                 if r < best:
                     best, best_n = r, n
             mark = " †" if stand_in else ""
-            print(f"{name + mark:15s} {label:5s} {pb.weight:8.3f} {r0:17.2e} {best:19.2e}  {best_n}")
+            print(f"{name + mark:15s} {label:5s} {pb.weight:8.3f} {f'{r0:.2e}{out0}':>17s} {best:19.2e}  {best_n}")
+    print("* the rest at the file rotation leaves the position bounds; the best in the relaxation counts only "
+          "rests within them (inf: none)")
     return 0
 
 
