@@ -189,8 +189,10 @@ PLAIN_RETRY_DEPTH = 1e-3
 #: A tightening stage (warm-started from a converged looser one) is stopped when its last
 #: ``SQPOptions.stall_window`` QPs reduced the l1 merit by less than this fraction: near a
 #: solution the SQP converges superlinearly, and on box_pivot the stage at eps 1e-6 crept at
-#: 4-8 % per QP for 14 QPs (3.2 s) without getting there. Not yet varied on tasks other
-#: than box_pivot (issue 12): on the 7 tasks that reach eps_min it did not stop a stage.
+#: 4-8 % per QP for 14 QPs (3.2 s) without getting there. Held out
+#: (``tools/check_constants.py --variants TIGHTENING``, 2026-12-17, the 14 mesh tasks):
+#: 0.3, 0.5 and 0.7 all solve the 14 in the same 79 QPs, so the test does not fire there.
+#: On plane_koala 0.2 lets the creeping 1e-4 stage run 43 QPs (123 s) and fail anyway.
 TIGHTENING_DECREASE = 0.5
 
 #: A point to which the load-shedding LP (:meth:`SQPSolver._shed_loads`) leaves at most this

@@ -67,6 +67,9 @@ def variants():
         ("deep_candidates = False", {}, lambda o: replace(o, deep_candidates=False)),
         # Found on plane_drug (a paper task, not among these).
         ("tight_restart = False", {}, lambda o: replace(o, tight_restart=False)),
+        # Chosen on box_pivot (not among these).
+        ("TIGHTENING_DECREASE = 0.3", {"TIGHTENING_DECREASE": 0.3}, lambda o: o),
+        ("TIGHTENING_DECREASE = 0.7", {"TIGHTENING_DECREASE": 0.7}, lambda o: o),
         # Found on plane_sphere and sphere_roll (neither among these).
         ("touch_points = False", {}, lambda o: replace(o, touch_points=False)),
     ]
