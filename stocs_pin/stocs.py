@@ -639,12 +639,12 @@ def _near_minimum(environment, world: np.ndarray) -> np.ndarray:
     return np.flatnonzero(coarse <= np.nanmin(coarse) + 2.0 * _grid_error(environment))
 
 
-def _comes_within(part, environment, world: np.ndarray, threshold: float) -> bool:
+def _comes_within(part, environment, world: np.ndarray, coarse: np.ndarray, order: np.ndarray,
+                  threshold: float) -> bool:
     """Does some point of ``world`` lie within ``threshold`` (m, exact distance) of
-    ``part``? Exact distances in chunks of 64 in the order of the grid's, until one is
+    ``part``? ``coarse`` are the points' grid distances to the whole environment and
+    ``order`` their argsort. Exact distances in chunks of 64 in that order, until one is
     found or the grid puts the rest beyond its error: usually one chunk."""
-    coarse = environment.distance(world)
-    order = np.argsort(coarse)
     limit = threshold + 2.0 * _grid_error(environment)
     for first in range(0, len(order), 64):
         chunk = order[first : first + 64]
@@ -689,13 +689,16 @@ def touch_vertices(problem: TrajectoryProblem, vertices: np.ndarray, cloud: np.n
         near_v = _near_minimum(env, world_v)
         if not len(near_v):
             continue
-        touched = max(float(np.nanmin(env.evaluate_exact(world_v[near_v])[0])), 0.0) + band
-        for part in parts:
-            phi, grad = part.evaluate_exact(world_v[near_v])
-            if not np.isfinite(phi).any() or np.nanmin(phi) > touched:
+        # The environment's distance is the smallest of its parts'.
+        exact = [part.evaluate_exact(world_v[near_v]) for part in parts]
+        lowest_by_part = [float(np.nanmin(phi)) if np.isfinite(phi).any() else np.inf for phi, _ in exact]
+        touched = max(min(lowest_by_part), 0.0) + band
+        coarse_c = env.distance(world_c)  # the cloud's broad phase, shared by the parts
+        order_c = np.argsort(coarse_c)
+        for part, (phi, grad), lowest in zip(parts, exact, lowest_by_part):
+            if lowest > touched:
                 continue  # this part is not where the object rests
-            lowest = float(np.nanmin(phi))
-            if _comes_within(part, env, world_c, lowest + band):
+            if _comes_within(part, env, world_c, coarse_c, order_c, lowest + band):
                 continue  # the cloud touches this part as closely
             touching = np.flatnonzero(phi <= lowest + band)
             first = int(np.argmin(phi[touching]))

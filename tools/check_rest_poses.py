@@ -121,15 +121,17 @@ def main(argv=None) -> int:
         pb = task.problem
         cloud = np.vstack([task.points, task.mesh.vertices]) if args.vertices else task.points
         for label, pose, tol in (("start", pb.start, pb.start_tolerance), ("goal", pb.goal, pb.goal_tolerance)):
-            r0, _ = rest_residual(pb, cloud, pose.rotation, pose.translation, args.band)
-            out0 = "" if within_bounds(pb, rested_position(pb, cloud, pose.rotation, pose.translation)) else "*"
+            x0 = rested_position(pb, cloud, pose.rotation, pose.translation)
+            r0, _ = rest_residual(pb, cloud, pose.rotation, x0, args.band)  # already resting: one query
+            out0 = "" if within_bounds(pb, x0) else "*"
             g = np.linspace(-tol, tol, args.grid)
             best, best_n = np.inf, 0
             for w in itertools.product(g, g, g):  # a few hundred LPs at most
                 R = pose.rotation @ pin.exp3(np.array(w))
-                if not within_bounds(pb, rested_position(pb, cloud, R, pose.translation)):
+                x = rested_position(pb, cloud, R, pose.translation)
+                if not within_bounds(pb, x):
                     continue  # the solver's position bounds forbid this rest
-                r, n = rest_residual(pb, cloud, R, pose.translation, args.band)
+                r, n = rest_residual(pb, cloud, R, x, args.band)
                 if r < best:
                     best, best_n = r, n
             mark = " †" if stand_in else ""
