@@ -31,9 +31,12 @@ def run(task, kind, points=None):
     pts = task.points if points is None else points
     t0 = time.perf_counter()
     options = stocs_options_for(task, kind)
-    result = solve(task.problem, pts, options)
+    # As solve_task: with the object mesh (touch points, mesh refinement, the mesh check).
+    meshes = dict(object_mesh=task.mesh, environment_parts=task.environment_parts)
+    result = solve(task.problem, pts, options, **meshes)
     wall = time.perf_counter() - t0
-    # The check solve() ran, with the tolerances of these options (success requires it).
+    # The check solve() ran (with the mesh check), with the tolerances of these options
+    # (success requires it); its cloud-level figures again, for the table.
     phys = check(task.problem, result, pts, options)
     return result, phys, result.success, wall
 
