@@ -115,3 +115,61 @@ def test_contact_normals_at_edges_do_not_swing():
     far = edge + np.array([0.0, 0.02, 0.005])
     _, g = grid.evaluate_exact(far[None])
     np.testing.assert_allclose(g[0], [0.0, 0.02, 0.005] / np.linalg.norm([0.0, 0.02, 0.005]), atol=1e-12)
+
+
+def test_contact_normals_are_interpolated_across_smooth_edges_only():
+    """On a tessellated sphere (edges of ~0.035 rad, below SMOOTH_EDGE_ANGLE) the contact
+    normal of a touching point follows the true surface normal much closer than its face's
+    normal and does not jump across an edge; on a cube (90 deg creases) it is the face normal."""
+    from stocs_pin.geometry.exact import SMOOTH_EDGE_ANGLE
+
+    sphere = shapes.icosphere(0.05, subdivisions=5)
+    dist = MeshDistance(sphere.vertices, sphere.faces)
+    dihedral = np.arccos(np.clip(np.einsum("fj,fej->fe", dist.face_normals, dist.across_normals), -1, 1))
+    assert dihedral.max() < SMOOTH_EDGE_ANGLE
+    rng = np.random.default_rng(5)
+    # Nearest points of random directions: on the faces, at random places within them.
+    d, q, _, contact = dist.nearest(rng.normal(size=(400, 3)) * 0.05 / np.sqrt(3) * 1.2)
+    true = q / np.linalg.norm(q, axis=1, keepdims=True)
+    ang_contact = np.arccos(np.clip(np.einsum("ij,ij->i", contact, true), -1, 1))
+    tri = np.array([_face_of(dist, p) for p in q[:50]])  # a few, for the face-normal baseline
+    ang_face = np.arccos(np.clip(np.einsum("ij,ij->i", dist.face_normals[tri], true[:50]), -1, 1))
+    assert ang_contact[:50].mean() < 0.3 * ang_face.mean()
+    # Across an edge: the midpoint of one edge, approached from both faces (1 um apart).
+    f0 = 0
+    a, b = sphere.vertices[sphere.faces[f0, 0]], sphere.vertices[sphere.faces[f0, 1]]
+    mid = 0.5 * (a + b)
+    centroid = sphere.vertices[sphere.faces[f0]].mean(axis=0)
+    inward = _unit_vec(centroid - mid)
+    outside = mid / np.linalg.norm(mid) * 1e-5
+    _, g1 = GridSDF.from_mesh(sphere, 0.01, use_cache=False).attach_mesh(
+        sphere.vertices, sphere.faces).evaluate_exact(np.array([mid + 1e-6 * inward + outside, mid - 1e-6 * inward + outside]))
+    assert np.arccos(np.clip(g1[0] @ g1[1], -1, 1)) < 1e-3
+    # A cube's corner normals are its face normals: its faces keep their own normals.
+    cube = shapes.box((0.2, 0.2, 0.2))
+    cd = MeshDistance(cube.vertices, cube.faces)
+    np.testing.assert_allclose(cd.corner_normals, np.repeat(cd.face_normals[:, None], 3, axis=1), atol=1e-12)
+
+
+def _unit_vec(v):
+    return v / np.linalg.norm(v)
+
+
+def _face_of(dist, point):
+    res = coal.DistanceResult()
+    tf = coal.Transform3s()
+    tf.setTranslation(np.asarray(point, dtype=np.float64))
+    coal.distance(dist.bvh, coal.Transform3s(), coal.Sphere(0.0), tf, coal.DistanceRequest(), res)
+    return res.b1
+
+
+def test_smooth_corner_normals_do_not_depend_on_the_chunk():
+    from stocs_pin.geometry.exact import corner_angles, smooth_corner_normals
+
+    mesh = shapes.icosphere(0.05, 4)  # edges of ~0.07 rad: smooth below a 0.1 rad crease
+    v, f = mesh.vertices, mesh.faces
+    n, *_ = pseudo_normals(v, f)
+    whole = smooth_corner_normals(v, f, n, corner_angles(v[f]), crease=0.1)
+    small = smooth_corner_normals(v, f, n, corner_angles(v[f]), crease=0.1, chunk=50)
+    np.testing.assert_allclose(small, whole, atol=1e-14)
+    assert not np.allclose(whole, np.repeat(n[:, None], 3, axis=1))  # it smooths something

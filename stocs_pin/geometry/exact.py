@@ -18,8 +18,9 @@ closed consistently oriented meshes; each pseudo-normal is oriented to agree wit
 grid's gradient, so that the inside-out parts of open scans (which the grid code
 flipped) give the right sign too. Away from the surface (``|phi_grid| > sure``) the grid's
 sign is used. The gradient is ``sign (p - q) / |p - q|`` (``q`` the nearest point) beyond
-``blend`` (1 mm) from the surface; nearer, it blends linearly into the nearest feature's
-pseudo-normal (the face normal on a face), so that the contact normal of a point touching
+``blend`` (1 mm) from the surface; nearer, it blends linearly into a contact normal (the
+face normal on a face, interpolated across the smooth edges of tessellated curved
+surfaces and rounded at convex creases), so that the contact normal of a point touching
 an edge or a vertex does not swing with sub-micrometre moves. The value stays exact.
 """
 
@@ -27,10 +28,25 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["MeshDistance", "pseudo_normals"]
+__all__ = ["MeshDistance", "pseudo_normals", "smooth_corner_normals"]
 
 #: Barycentric coordinate below which the nearest point counts as on an edge / vertex.
 FEATURE_TOLERANCE = 1e-9
+
+#: Edges whose two faces meet at less than this angle (rad) are *smooth*: a tessellated
+#: curved surface, across which the contact normal is interpolated (Phong) instead of
+#: jumping; sharper edges are creases, where the face normal holds (rounded within
+#: ``blend`` at convex ones). Why: on fractal_sphere (8 mm facets, dihedral angles
+#: 0.016 rad median) each SQP step moved contacts across facets, the refreshed face
+#: normals raised the merit up to 9x after accepted steps, and the 1e-4 stage never
+#: converged; with interpolated normals the plan reaches true contact (21 QPs). 0.05, 0.1
+#: and 0.2 give fractal_sphere the same plan. Held out (not used to choose it):
+#: cylinder_curve takes 6 / 10 / 13 QPs at 0.05 / 0.1 / 0.2 (6 with creases only), box_bowl
+#: 8 at all three (6 with creases only), sofa_pillow 83 at 0.05 and 100 at 0.1 (88 with
+#: creases only), plate_plate 11 at 0.05. Every edge of the built-in box-like meshes and
+#: the 15 deg slope (0.26 rad) stay creases. The normal differs from the face normal by
+#: less than this angle.
+SMOOTH_EDGE_ANGLE = 0.05
 
 
 def pseudo_normals(vertices: np.ndarray, faces: np.ndarray):
@@ -47,11 +63,7 @@ def pseudo_normals(vertices: np.ndarray, faces: np.ndarray):
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     normal = _unit(normal)
     # Angle-weighted vertex normals.
-    angles = np.empty((len(f), 3))
-    for k in range(3):  # the three corners, each vectorised over faces
-        u = _unit(tri[:, (k + 1) % 3] - tri[:, k])
-        w = _unit(tri[:, (k + 2) % 3] - tri[:, k])
-        angles[:, k] = np.arccos(np.clip(np.einsum("ij,ij->i", u, w), -1.0, 1.0))
+    angles = corner_angles(tri)
     vertex = np.zeros_like(v)
     np.add.at(vertex, f.ravel(), (angles[:, :, None] * normal[:, None, :]).reshape(-1, 3))
     vertex = _unit(vertex)
@@ -81,6 +93,60 @@ def pseudo_normals(vertices: np.ndarray, faces: np.ndarray):
     return normal, edge, vertex, across, convex
 
 
+def corner_angles(triangles: np.ndarray) -> np.ndarray:
+    """Interior angle (rad) at each corner of each triangle (m, 3, 3) -> (m, 3)."""
+    angles = np.empty(triangles.shape[:2])
+    for k in range(3):  # the three corners, each vectorised over faces
+        u = _unit(triangles[:, (k + 1) % 3] - triangles[:, k])
+        w = _unit(triangles[:, (k + 2) % 3] - triangles[:, k])
+        angles[:, k] = np.arccos(np.clip(np.einsum("ij,ij->i", u, w), -1.0, 1.0))
+    return angles
+
+
+def smooth_corner_normals(vertices: np.ndarray, faces: np.ndarray, face_normals: np.ndarray,
+                          corner_angles: np.ndarray, crease: float = SMOOTH_EDGE_ANGLE,
+                          chunk: int = 1 << 21) -> np.ndarray:
+    """Per face corner (m, 3, 3): the angle-weighted mean normal of the faces at that corner's
+    vertex whose normal lies within ``crease`` rad of the face's own (the face included), so
+    that interpolating them over a face (Phong) turns the normal continuously across smooth
+    edges and leaves it the face normal beside creases (a box's faces keep their normals).
+
+    Vectorised over the (face corner, face at the same vertex) pairs, ``chunk`` at a time.
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    m = len(f)
+    vertex = f.ravel()  # incidence i = 3 * face + corner
+    order = np.argsort(vertex, kind="stable")
+    counts = np.bincount(vertex, minlength=len(vertices))
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    per = counts[vertex[order]]  # the fan size of each sorted incidence
+    cos_crease = np.cos(crease)
+    acc = np.zeros((3 * m, 3))
+    weight = np.asarray(corner_angles, dtype=np.float64).ravel()
+    normal_of = np.repeat(np.asarray(face_normals, dtype=np.float64), 3, axis=0)  # per incidence
+    ends = np.cumsum(per)
+    lo = 0
+    while lo < 3 * m:  # chunks of whole fans' pairs, not a loop over points
+        hi = int(np.searchsorted(ends, ends[lo - 1] + chunk if lo else chunk, side="right"))
+        hi = max(hi, lo + 1)
+        sizes = per[lo:hi]
+        a = np.repeat(np.arange(lo, hi), sizes)  # sorted position of the corner
+        first = np.repeat(np.cumsum(sizes) - sizes, sizes)
+        b = np.repeat(starts[vertex[order[lo:hi]]], sizes) + np.arange(len(a)) - first
+        ia, ib = order[a], order[b]
+        keep = np.einsum("ij,ij->i", normal_of[ia], normal_of[ib]) >= cos_crease
+        ia, ib = ia[keep], ib[keep]
+        contrib = weight[ib][:, None] * normal_of[ib]
+        for k in range(3):  # three components, each one bincount
+            acc[:, k] += np.bincount(ia, weights=contrib[:, k], minlength=3 * m)
+        lo = hi
+    out = _unit(acc).reshape(m, 3, 3)
+    # A degenerate corner (zero angle everywhere) keeps the face normal.
+    bad = np.linalg.norm(out, axis=2) < 0.5
+    out[bad] = np.broadcast_to(np.asarray(face_normals)[:, None, :], out.shape)[bad]
+    return out
+
+
 def _unit(x: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(x, axis=-1, keepdims=True)
     return np.where(n > 0, x / np.where(n > 0, n, 1.0), 0.0)
@@ -94,9 +160,12 @@ class MeshDistance:
         faces: (m, 3) vertex indices, counter-clockwise seen from outside where known.
         blend: distance (m) below which the gradient near edges and vertices blends into
             the nearest feature's pseudo-normal (see :meth:`signed`). Default 1 mm.
+        crease: edges whose faces meet at more than this angle (rad) are creases; across
+            the others the contact normal is interpolated (:data:`SMOOTH_EDGE_ANGLE`).
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, blend: float = 1e-3):
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, blend: float = 1e-3,
+                 crease: float = SMOOTH_EDGE_ANGLE):
         import coal
 
         v = np.ascontiguousarray(vertices, dtype=np.float64)
@@ -105,7 +174,10 @@ class MeshDistance:
             raise ValueError(f"MeshDistance needs (n, 3) vertices and (m, 3) faces, got {v.shape}, {f.shape}")
         if not (np.isfinite(blend) and blend > 0):
             raise ValueError(f"blend must be a positive distance in m, got {blend!r}")
+        if not (np.isfinite(crease) and 0 <= crease <= np.pi):
+            raise ValueError(f"crease must be an angle in [0, pi] rad, got {crease!r}")
         self.blend = float(blend)
+        self.crease = float(crease)
         self.vertices, self.faces = v, f
         self.bvh = coal.BVHModelOBBRSS()
         self.bvh.beginModel(len(f), len(v))
@@ -115,6 +187,10 @@ class MeshDistance:
         (self.face_normals, self.edge_normals, self.vertex_normals, self.across_normals,
          self.convex_edges) = pseudo_normals(v, f)
         tri = v[f]
+        self.corner_normals = smooth_corner_normals(v, f, self.face_normals, corner_angles(tri), crease)
+        # Creases: edges whose faces meet at more than ``crease``; only convex ones are rounded.
+        self.rounded_edges = self.convex_edges & (
+            np.einsum("fj,fej->fe", self.face_normals, self.across_normals) < np.cos(crease))
         edge_length = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2)  # edge e: corner e -> e + 1
         area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
         # Altitude onto edge e (from the corner opposite it), and the rounding radius of
@@ -147,14 +223,17 @@ class MeshDistance:
 
     def _feature_normals(self, q: np.ndarray, tri: np.ndarray):
         """Per nearest point: the pseudo-normal of its feature (face, edge or vertex), for
-        the sign; and a contact normal that turns continuously across convex edges.
+        the sign; and a contact normal that turns continuously across smooth and convex edges.
 
-        The contact normal is ``normalise(n_f + sum_e w_e n_e)`` over the face's convex
-        edges ``e`` with the normals ``n_e`` of the faces across them and weights
-        ``w_e = max(0, 1 - s_e / r)`` (``s_e`` the in-plane distance of q to the edge,
-        ``r`` the face's rounding radius): at an edge it is the edge's pseudo-normal seen
-        from either face, at a box corner the corner's diagonal, and the face normal
-        beyond ``r`` from any convex edge. Concave edges are not rounded (a box beside a
+        The contact normal is ``normalise(n_s + sum_e w_e n_e)``. ``n_s`` is the face's
+        corner normals (:func:`smooth_corner_normals`) interpolated with the barycentric
+        coordinates of q: the face normal on a face whose edges are all creases, turning
+        continuously across smooth edges (a tessellated curved surface). The sum runs over
+        the face's convex creases ``e`` with the normals ``n_e`` of the faces across them
+        and weights ``w_e = max(0, 1 - s_e / r)`` (``s_e`` the in-plane distance of q to
+        the edge, ``r`` the face's rounding radius): at such an edge it is the edge's
+        pseudo-normal seen from either face, at a box corner the corner's diagonal, and the
+        face normal beyond ``r`` from it. Concave creases are not rounded (a box beside a
         wall keeps the floor's normal).
         """
         corners = self.vertices[self.faces[tri]]  # (n, 3, 3)
@@ -184,8 +263,12 @@ class MeshDistance:
         edge_of_corner = np.array([1, 2, 0])
         s_edge = np.empty_like(bary)
         s_edge[:, edge_of_corner] = np.clip(bary, 0.0, None) * self.altitude[tri][:, edge_of_corner]
-        w = np.clip(1.0 - s_edge / self.rounding[tri][:, None], 0.0, 1.0) * self.convex_edges[tri]
-        smooth = _unit(self.face_normals[tri] + np.einsum("ne,nej->nj", w, self.across_normals[tri]))
+        w = np.clip(1.0 - s_edge / self.rounding[tri][:, None], 0.0, 1.0) * self.rounded_edges[tri]
+        # Phong: the corner normals interpolated at q (the face normal beside creases).
+        weights = np.clip(bary, 0.0, None)
+        weights /= np.maximum(weights.sum(axis=1, keepdims=True), 1e-300)
+        phong = _unit(np.einsum("nk,nkj->nj", weights, self.corner_normals[tri]))
+        smooth = _unit(phong + np.einsum("ne,nej->nj", w, self.across_normals[tri]))
         return pseudo, smooth
 
     def signed(self, points: np.ndarray, grid_phi: np.ndarray, grid_grad: np.ndarray, sure: float):
