@@ -121,7 +121,10 @@ class ScholtesOptions:
             (:meth:`SQPSolver._stage`). Default True.
         polish_iterations: polishing rounds (one QP each, :meth:`SQPSolver._polish`).
             Default 6: the built-in tasks needed 1-4 (with 3, ltool_rotate fails; 12 changes
-            nothing on the 7 tasks of ``tools/check_constants.py``' shedding set).
+            nothing on the 7 tasks of ``tools/check_constants.py``' shedding set). Past them,
+            and past the QP budget (by up to FINISH_EXTRA), rounds go on while each of the
+            last FINISH_WINDOW cut the violation by FINISH_RATE (fractal_sphere: rounds 4-6
+            cut it 3x each, and true contact came at round 9).
         bisect_final: when the final stage (eps_min) fails, not for want of QPs, from the
             converged stage before it, try once at the geometric mean of the two (1e-5
             after 1e-4), warm-started from that stage's solution, then eps_min again. On
@@ -223,7 +226,8 @@ INTERRUPT_HALVINGS = 8
 #: (seed 3: 8 QPs at a rate of 0.21 per QP, stopped at 3.3e-7 by the budget of 20, true
 #: contact in 2 more). Held out (tools/check_constants.py, the mesh tasks but box_ledge, and
 #: Table II): it never fires there, so FINISH_EXTRA = 0 gives the same solves (README: "When
-#: the QP budget ends a converging solve").
+#: the QP budget ends a converging solve"). The same rule lets polishing rounds go on past
+#: ``polish_iterations`` and the budget (:meth:`SQPSolver._polish`).
 FINISH_EXTRA = 5
 FINISH_WINDOW = 3
 FINISH_RATE = 0.5
@@ -793,21 +797,30 @@ class SQPSolver:
         pairs of :meth:`_polish_mask`), pins the rest, and takes one SQP step at ``eps_min``
         (elastic if the linearisation is infeasible). The choice is remade every round, as
         the step closes some gaps and opens others; rounds stop when two do not halve the
-        violation (:data:`POLISH_DECREASE`). Returns ``(status, iterate)`` of the last
+        violation (:data:`POLISH_DECREASE`), and after ``polish_iterations`` rounds unless
+        they are converging (:meth:`_finishing`). Returns ``(status, iterate)`` of the last
         round: CONVERGED means feasible at ``eps_min`` with the round's pins (which are
         complementary: the pinned members are zero)."""
         status, violations = Status.INFEASIBLE, []
-        for _ in range(self.options.scholtes.polish_iterations):
+        rounds = 0
+        while True:
+            # Past the rounds or the QP budget, a round is taken only while polishing converges
+            # (:meth:`_finishing`: each of the last rounds cut the violation by half or more).
+            finishing = rounds >= self.options.scholtes.polish_iterations or run.used >= run.budget
+            if finishing and not self._finishing(violations, run):
+                break
+            rounds += 1
             shed = self._shed_loads(mpcc, ws, it)
             if shed is not None:
                 it, ws.fixed_zero = shed
             else:
                 ws.fixed_zero = self._polish_mask(mpcc, it)
             try:
-                status, _, it = self._run_stage(mpcc, ws, it, eps_min, self.options.tolerance, run, limit=1)
+                status, _, it = self._run_stage(mpcc, ws, it, eps_min, self.options.tolerance, run, limit=1,
+                                                past_budget=finishing)
             finally:
                 ws.fixed_zero = None
-            if status is not Status.ITERATION_LIMIT or run.used >= run.budget:
+            if status is not Status.ITERATION_LIMIT:
                 break
             violations.append(run.violation)  # of the returned iterate, with the round's pins
             if len(violations) >= 3 and violations[-1] > POLISH_DECREASE * violations[-3]:
@@ -912,14 +925,15 @@ class SQPSolver:
 
     def _run_stage(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float, tol: float, run: _Run,
                    limit: int | None = None, elastic: bool = True, stall_plain: bool = False,
-                   finish: bool = False):
+                   finish: bool = False, past_budget: bool = False):
         """SQP iterations at fixed eps until the scaled violation is <= tol.
 
         With ``stall_plain`` (a tightening stage, warm-started from a converged looser one)
         the stall test also stops runs of plain QPs: a relaxation the SQP cannot reach in a
         few QPs it does not reach in many (:data:`TIGHTENING_DECREASE`), and the caller keeps
         the looser solution. With ``finish`` (the final stage) a stage that is converging
-        when the budget runs out may finish (:data:`FINISH_EXTRA`).
+        when the budget runs out may finish (:data:`FINISH_EXTRA`); ``past_budget`` lets a
+        polishing round that its caller found converging take its QP past the budget.
 
         Returns ``(status, message, iterate)``; ``run`` accumulates counts and timings.
         """
@@ -951,7 +965,7 @@ class SQPSolver:
             if viol0 <= tol:
                 return Status.CONVERGED, "", it
             violations.append(viol0)
-            if run.used >= run.budget and not (finish and self._finishing(violations, run)):
+            if run.used >= run.budget and not past_budget and not (finish and self._finishing(violations, run)):
                 extra = f" (and {run.used - run.budget} more to finish)" if run.used > run.budget else ""
                 return Status.ITERATION_LIMIT, f"QP budget of {run.budget} used{extra}", it
             if limit is not None and used_here >= limit:

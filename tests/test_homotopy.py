@@ -433,3 +433,42 @@ def test_a_failed_final_stage_is_tried_once_halfway(monkeypatch):
     res = SQPSolver(SQPOptions(scholtes=ScholtesOptions(polish=False))).solve(mpcc, mpcc.initial_iterate())
     assert res.status is Status.RELAXED and res.eps == pytest.approx(1e-5)
     assert stages == pytest.approx([1e-2, 1e-4, 1e-6, 1e-5, 1e-6])
+
+
+@pytest.mark.parametrize("rate, budget_left, expect", [
+    (0.3, 100, "converged"),  # converging: past polish_iterations until it converges
+    (0.7, 100, "stopped"),  # creeping: the rounds hold
+    (0.3, 5, "extra"),  # converging at the budget: at most FINISH_EXTRA more QPs
+])
+def test_polishing_goes_on_past_its_rounds_only_while_it_converges(monkeypatch, rate, budget_left, expect):
+    """Each stubbed polishing round is one QP that multiplies the violation by ``rate``."""
+    from types import SimpleNamespace
+
+    from stocs_pin.sqp import FINISH_EXTRA, FINISH_WINDOW, _Run
+
+    options = SQPOptions(scholtes=ScholtesOptions(polish_iterations=FINISH_WINDOW + 1))
+    solver = SQPSolver(options)
+    monkeypatch.setattr(SQPSolver, "_shed_loads", lambda self, mpcc, ws, it: None)
+    monkeypatch.setattr(SQPSolver, "_polish_mask", staticmethod(lambda mpcc, it: None))
+
+    def one_round(self, mpcc, ws, it, eps, tol, run, limit=None, past_budget=False, **kw):
+        if run.violation <= tol:
+            return Status.CONVERGED, "", it
+        if run.used >= run.budget and not past_budget:
+            return Status.ITERATION_LIMIT, "QP budget used", it
+        run.used += 1
+        run.violation *= rate
+        return Status.ITERATION_LIMIT, "limit of 1 QP(s) for this call used", it
+
+    monkeypatch.setattr(SQPSolver, "_run_stage", one_round)
+    run = _Run(budget=10 + budget_left, qp_layout=None, used=10)
+    run.violation = 1e-2
+    status, _ = solver._polish(None, SimpleNamespace(fixed_zero=None), None, 1e-6, run)
+    needed = int(np.ceil(np.log(options.tolerance / 1e-2) / np.log(rate)))  # rounds to converge
+    if expect == "converged":
+        assert status is Status.CONVERGED and run.used == 10 + needed
+        assert needed > options.scholtes.polish_iterations
+    elif expect == "stopped":
+        assert status is not Status.CONVERGED and run.used == 10 + options.scholtes.polish_iterations
+    else:
+        assert status is not Status.CONVERGED and run.used == run.budget + FINISH_EXTRA
