@@ -278,6 +278,9 @@ class MPCCWorkspace:
             ``frame_derivatives``).
         fixed_zero: boolean mask over the variables pinned at 0 while polishing, or None.
         eq_scale, in_scale: the row scales of the last assembly.
+        face_normals: refresh the frames about the nearest mesh face's normal instead of
+            the smoothed contact normal (the solver's final pass,
+            :attr:`~stocs_pin.sqp.ScholtesOptions.face_normal_pass`).
     """
 
     normals: np.ndarray
@@ -288,6 +291,7 @@ class MPCCWorkspace:
     fixed_zero: np.ndarray | None = None
     eq_scale: np.ndarray | None = None
     in_scale: np.ndarray | None = None
+    face_normals: bool = False
 
 
 class InnerMPCC:
@@ -547,17 +551,18 @@ class InnerMPCC:
         R = it.rotations[L.point_step]
         return it.positions[L.point_step] + np.einsum("nij,nj->ni", R, self.points)
 
-    def contact_distances(self, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def contact_distances(self, world: np.ndarray, face_normals: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """``(phi, grad)`` of each index point (world positions ``world``) to its own
-        environment part, exact where the part knows how (``evaluate_exact``)."""
+        environment part, exact where the part knows how (``evaluate_exact``; with
+        ``face_normals`` the gradient at a mesh is its nearest face's normal)."""
         if self.part is None:
-            return self.problem.environment.evaluate_exact(world)
+            return self.problem.environment.evaluate_exact(world, face_normals)
         phi = np.empty(len(world))
         grad = np.empty((len(world), 3))
         for j, part in enumerate(self.environment_parts):  # a handful of parts
             rows = np.flatnonzero(self.part == j)
             if len(rows):
-                phi[rows], grad[rows] = part.evaluate_exact(world[rows])
+                phi[rows], grad[rows] = part.evaluate_exact(world[rows], face_normals)
         return phi, grad
 
     def index_penetration(self, it: Iterate) -> float:
@@ -568,12 +573,13 @@ class InnerMPCC:
         return max(0.0, -float(self.contact_distances(self.world_points(it))[0].min()))
 
     def refresh_frames(self, ws: MPCCWorkspace, it: Iterate) -> None:
-        """Re-evaluate each index point's contact normal and pyramid edges at ``it``, in ``ws``."""
+        """Re-evaluate each index point's contact normal and pyramid edges at ``it``, in ``ws``
+        (about the nearest face's normal if ``ws.face_normals``)."""
         if not self.layout.n_points:
             return
         env = self.problem.environment
         world = self.world_points(it)
-        _, grad = self.contact_distances(world)
+        _, grad = self.contact_distances(world, ws.face_normals)
         norm = np.linalg.norm(grad, axis=1, keepdims=True)
         bad = norm[:, 0] < 1e-12
         grad = np.where(bad[:, None], np.array([0.0, 0.0, 1.0]), grad / np.maximum(norm, 1e-12))

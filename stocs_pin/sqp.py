@@ -131,6 +131,13 @@ class ScholtesOptions:
             plane_mustard seed 2 and plate_plate seed 1 the 1e-6 stage crept (4 plain QPs
             cut the violation by less than half) and the plan ended relaxed; with the
             intermediate stage both reach true contact (README). Default True.
+        face_normal_pass: once the final stage has converged (or polishing has), take up to
+            :data:`FACE_PASS_QPS` more QPs at eps_min with every friction frame about the
+            normal of the contact's nearest mesh face (``MPCCWorkspace.face_normals``)
+            instead of the contact normal that the homotopy needs to converge (interpolated
+            across smooth edges, rounded at convex creases): the plan's forces then lie in
+            the cones of the mesh as it is, which is what ``verify`` checks. If the pass does
+            not converge, the solve keeps its result and says so. Default True.
     """
 
     eps_initial: float = 1e-2
@@ -142,6 +149,7 @@ class ScholtesOptions:
     polish_iterations: int = 6
     shed_stages: bool = True
     bisect_final: bool = True
+    face_normal_pass: bool = True
 
     def __post_init__(self):
         if not (0 < self.eps_min <= self.eps_initial):
@@ -231,6 +239,11 @@ INTERRUPT_HALVINGS = 8
 FINISH_EXTRA = 5
 FINISH_WINDOW = 3
 FINISH_RATE = 0.5
+
+#: QPs the final pass about the mesh faces' normals may take
+#: (:attr:`ScholtesOptions.face_normal_pass`). From converged plans it took 0-4 on the
+#: built-in and paper tasks (README: "Friction cones about the mesh's faces").
+FACE_PASS_QPS = 6
 
 
 @dataclass(frozen=True)
@@ -675,6 +688,7 @@ class SQPSolver:
         t_start = time.perf_counter()
         it = iterate.copy()
         ws = mpcc.new_workspace() if workspace is None else workspace
+        ws.face_normals = False  # the homotopy works on the smoothed contact normals
         if opts.verbose:
             log.info("%4s %9s %10s %10s %9s %6s %8s %7s", "iter", "eps", "merit", "viol", "step",
                      "alpha", "qp_iter", "qp_ms")
@@ -723,6 +737,9 @@ class SQPSolver:
                     break
                 # A wrong guess (infeasible, or not converged in its budget): go on down the
                 # schedule from the unpolished iterate.
+        face_note = ""
+        if opts.scholtes.face_normal_pass and status is Status.CONVERGED and eps == schedule[-1]:
+            it, face_note = self._face_normal_pass(mpcc, ws, it, eps, run)
         t0 = time.perf_counter()
         mpcc.refresh_frames(ws, it)
         res = residuals(mpcc, ws, it, eps)
@@ -731,7 +748,22 @@ class SQPSolver:
         timings.other = max(0.0, time.perf_counter() - t_start - timings.qp - timings.assembly)
         if polished:
             message = "polished: pinned pairs exact, the others within eps_min"
+        message += face_note
         return SQPResult(status, it, run.used, eps, res, timings, run.history, message, ws, out_of_budget)
+
+    def _face_normal_pass(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float,
+                          run: _Run) -> tuple[Iterate, str]:
+        """The final pass of :attr:`ScholtesOptions.face_normal_pass` from the converged
+        ``it``: ``(iterate, "")`` with ``ws.face_normals`` left on if it converges, else
+        ``(it, note)`` with the smoothed frames back. Primitives and faces away from smooth
+        edges and convex creases have the same frames either way: no QP."""
+        ws.face_normals = True
+        status, message, out = self._run_stage(mpcc, ws, it, eps, self.options.tolerance, run,
+                                               limit=FACE_PASS_QPS, past_budget=True)
+        if status is Status.CONVERGED:
+            return out, ""
+        ws.face_normals = False
+        return it, f"; the pass about the mesh's face normals did not converge ({message})"
 
     @staticmethod
     def _polish_mask(mpcc: InnerMPCC, it: Iterate) -> np.ndarray:

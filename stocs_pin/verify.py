@@ -16,7 +16,8 @@ Checks (units in brackets; each has a tolerance in :class:`Tolerances`)
 ``balance_force/torque`` quasi-dynamic Newton-Euler residual about the centre of mass
                          ``sum f + m g - m v/dt``, ``sum (p - c) x f - R I R^T w/dt`` [N, N m]
 ``friction_cone``        ``|f_t| - mu f_n`` of the environment forces (about the SDF normal
-                         at the rebuilt point) and of the robot forces (about the robot
+                         at the rebuilt point; on a mesh, its nearest face's normal) and
+                         of the robot forces (about the robot
                          normal rotated to world) [N]
 ``complementarity``      ``f_n max(phi, 0)`` at the contact points [N m]
 ``dissipation``          maximal dissipation with sliding (below) [W]
@@ -611,9 +612,10 @@ class PhysicsCheck:
 
 def _contact_distances(env, points: np.ndarray, parts: np.ndarray | None):
     """Exact distances and normals of contact points to their own environment part (the
-    whole environment when the result names no parts)."""
+    whole environment when the result names no parts); on a mesh the normal is the nearest
+    face's own, not the solver's smoothed contact normal."""
     if parts is None:
-        return env.evaluate_exact(points)
+        return env.evaluate_exact(points, face_normals=True)
     parts = np.asarray(parts, dtype=np.int64)
     fields = env.contact_parts
     if len(parts) != len(points) or (len(parts) and (parts.min() < 0 or parts.max() >= len(fields))):
@@ -623,7 +625,7 @@ def _contact_distances(env, points: np.ndarray, parts: np.ndarray | None):
     for j, part in enumerate(fields):  # a handful of parts
         rows = np.flatnonzero(parts == j)
         if len(rows):
-            phi[rows], grad[rows] = part.evaluate_exact(points[rows])
+            phi[rows], grad[rows] = part.evaluate_exact(points[rows], face_normals=True)
     return phi, grad
 
 

@@ -173,3 +173,22 @@ def test_smooth_corner_normals_do_not_depend_on_the_chunk():
     small = smooth_corner_normals(v, f, n, corner_angles(v[f]), crease=0.1, chunk=50)
     np.testing.assert_allclose(small, whole, atol=1e-14)
     assert not np.allclose(whole, np.repeat(n[:, None], 3, axis=1))  # it smooths something
+
+
+def test_face_normals_mode_gives_the_nearest_face_normal():
+    """``evaluate_exact(..., face_normals=True)``: at a touching point the gradient is the
+    normal of the face the point lies on (what the solver's final pass and verify use),
+    while the default contact normal is interpolated across the sphere's smooth edges."""
+    sphere = shapes.icosphere(0.05, subdivisions=5)
+    grid = GridSDF.from_mesh(sphere, 0.01, use_cache=False).attach_mesh(sphere.vertices, sphere.faces)
+    dist = grid.exact
+    tri = sphere.vertices[sphere.faces[:40]]
+    centroid = tri.mean(axis=1)
+    outward = dist.face_normals[:40] * np.sign(np.einsum("ij,ij->i", dist.face_normals[:40], centroid))[:, None]
+    # Points on 40 faces, off their centroids, 1 um outside.
+    on_face = np.einsum("k,nkj->nj", np.array([0.6, 0.3, 0.1]), tri) + 1e-6 * outward
+    phi, smooth = grid.evaluate_exact(on_face)
+    phi_f, face = grid.evaluate_exact(on_face, face_normals=True)
+    np.testing.assert_array_equal(phi_f, phi)  # the same exact distance
+    np.testing.assert_allclose(face, outward, atol=1e-3)  # the face's normal (1 um into the blend)
+    assert np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", smooth, face), -1, 1))).max() > 0.1

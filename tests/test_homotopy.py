@@ -113,8 +113,8 @@ def test_stages_are_warm_started_down_the_schedule(push, monkeypatch):
     assert eps_seen[0] == pytest.approx(1e-2)  # the loose start
     assert all(e2 <= e1 for e1, e2 in zip(eps_seen, eps_seen[1:]))
     assert {-4.0, -6.0} <= set(np.round(np.log10(eps_seen))) <= {-2.0, -4.0, -6.0}
-    # Each stage starts where the previous one ended (polishing and load shedding off:
-    # stages only).
+    # Each stage starts where the previous one ended (polishing, load shedding and the
+    # face-normal pass off: stages only).
     stages = []
     run_stage = SQPSolver._run_stage
 
@@ -126,7 +126,8 @@ def test_stages_are_warm_started_down_the_schedule(push, monkeypatch):
     monkeypatch.setattr(SQPSolver, "_run_stage", recording)
     pb = push_problem()
     mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
-    out = SQPSolver(SQPOptions(scholtes=ScholtesOptions(polish=False, shed_stages=False))).solve(
+    out = SQPSolver(SQPOptions(scholtes=ScholtesOptions(polish=False, shed_stages=False,
+                                                         face_normal_pass=False))).solve(
         mpcc, mpcc.initial_iterate())
     assert out.status is Status.CONVERGED, out.message
     assert [e for e, _, _ in stages] == pytest.approx([1e-2, 1e-4, 1e-6])
@@ -403,7 +404,8 @@ def test_the_certificate_of_a_consistent_linearisation_is_zero(push):
 def test_a_failed_final_stage_is_tried_once_halfway(monkeypatch):
     """``ScholtesOptions.bisect_final``: when the stage at eps_min fails once after the one at
     1e-4 converged, the solver tries 1e-5 from the 1e-4 solution, then eps_min again, and
-    converges there. Polishing is off, so that the stages are the schedule's."""
+    converges there. Polishing and the face-normal pass are off, so that the stages are the
+    schedule's."""
     run_stage = SQPSolver._run_stage
     stages = []
 
@@ -416,7 +418,8 @@ def test_a_failed_final_stage_is_tried_once_halfway(monkeypatch):
     monkeypatch.setattr(SQPSolver, "_run_stage", failing_once_at_eps_min)
     pb = push_problem()
     mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
-    res = SQPSolver(SQPOptions(scholtes=ScholtesOptions(polish=False))).solve(mpcc, mpcc.initial_iterate())
+    stages_only = ScholtesOptions(polish=False, face_normal_pass=False)
+    res = SQPSolver(SQPOptions(scholtes=stages_only)).solve(mpcc, mpcc.initial_iterate())
     assert res.converged and res.eps == pytest.approx(1e-6)
     assert stages == pytest.approx([1e-2, 1e-4, 1e-6, 1e-5, 1e-6])
     assert pairs_within(mpcc, res.iterate, 1e-6, SQPOptions().tolerance)
@@ -430,7 +433,8 @@ def test_a_failed_final_stage_is_tried_once_halfway(monkeypatch):
         return run_stage(self, mpcc, ws, it, eps, tol, run, **kw)
 
     monkeypatch.setattr(SQPSolver, "_run_stage", failing_at_eps_min)
-    res = SQPSolver(SQPOptions(scholtes=ScholtesOptions(polish=False))).solve(mpcc, mpcc.initial_iterate())
+    stages_only = ScholtesOptions(polish=False, face_normal_pass=False)
+    res = SQPSolver(SQPOptions(scholtes=stages_only)).solve(mpcc, mpcc.initial_iterate())
     assert res.status is Status.RELAXED and res.eps == pytest.approx(1e-5)
     assert stages == pytest.approx([1e-2, 1e-4, 1e-6, 1e-5, 1e-6])
 
@@ -472,3 +476,29 @@ def test_polishing_goes_on_past_its_rounds_only_while_it_converges(monkeypatch, 
         assert status is not Status.CONVERGED and run.used == 10 + options.scholtes.polish_iterations
     else:
         assert status is not Status.CONVERGED and run.used == run.budget + FINISH_EXTRA
+
+
+def test_a_face_normal_pass_that_fails_keeps_the_converged_plan_and_says_so(monkeypatch):
+    """``ScholtesOptions.face_normal_pass``: the pass runs once, after the final stage, with
+    the workspace's face normals on; if it fails, the result is the converged plan before
+    it, with the smoothed frames back and a note in the message."""
+    run_stage = SQPSolver._run_stage
+    passes = []
+
+    def failing_pass(self, mpcc, ws, it, eps, tol, run, **kw):
+        if ws.face_normals:
+            passes.append((eps, kw.get("limit")))
+            return Status.INFEASIBLE, "forced failure", it
+        return run_stage(self, mpcc, ws, it, eps, tol, run, **kw)
+
+    monkeypatch.setattr(SQPSolver, "_run_stage", failing_pass)
+    pb = push_problem()
+    mpcc = InnerMPCC(pb, [CORNERS] * pb.n_steps)
+    plain = SQPSolver(SQPOptions(scholtes=ScholtesOptions(face_normal_pass=False))).solve(mpcc, mpcc.initial_iterate())
+    res = SQPSolver(SQPOptions()).solve(mpcc, mpcc.initial_iterate())
+    from stocs_pin.sqp import FACE_PASS_QPS
+
+    assert passes == [(pytest.approx(1e-6), FACE_PASS_QPS)]
+    assert res.converged and not res.workspace.face_normals
+    assert "face normals did not converge (forced failure)" in res.message
+    np.testing.assert_array_equal(res.iterate.values, plain.iterate.values)

@@ -508,9 +508,10 @@ def test_plane_sphere_rests_on_its_touch_point_in_true_contact(paper_tasks):
 def test_fractal_sphere_reaches_true_contact_on_the_faceted_terrain(paper_tasks, paper_models, raw_tasks):
     """fractal_sphere (a sphere pivoted over 8 mm facets of a fractal terrain) reaches true
     contact with TAMVO+SD+TS: the contact normals turn continuously across the terrain's
-    smooth edges (geometry.exact.SMOOTH_EDGE_ANGLE) and polishing, converging, may finish
-    past its rounds. Recomputed here with Coal's own distance call on the terrain mesh:
-    every loaded contact touches within 0.05 mm, and each step balances its weight."""
+    smooth edges (geometry.exact.SMOOTH_EDGE_ANGLE), polishing, converging, may finish
+    past its rounds, and a final pass puts the forces in the cones of the faces themselves.
+    Recomputed here with Coal's own distance call on the terrain mesh: every loaded contact
+    touches within 0.05 mm, inside the friction cone about its face's normal."""
     import coal
 
     from stocs_pin.oracle import OracleKind
@@ -531,15 +532,23 @@ def test_fractal_sphere_reaches_true_contact_on_the_faceted_terrain(paper_tasks,
     bvh.addVertices(np.ascontiguousarray(terrain.vertices, dtype=np.float64))
     bvh.addTriangles(np.ascontiguousarray(terrain.faces, dtype=np.int64))
     bvh.endModel()
+    tri = terrain.vertices[terrain.faces]
+    face_normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    face_normal /= np.linalg.norm(face_normal, axis=1, keepdims=True)
     cloud = res.solver_cloud(p.points)
-    W = p.problem.weight
+    W, mu = p.problem.weight, p.problem.friction
     for pose, idx, forces in zip(res.poses, res.contact_indices, res.contact_forces):
         loaded = np.linalg.norm(forces, axis=1) > 1e-2 * W
         world = cloud[np.asarray(idx)[loaded]] @ pose.rotation.T + pose.translation
-        for point in world:  # a handful of loaded contacts per step
+        for point, force in zip(world, np.asarray(forces)[loaded]):  # a handful per step
             tf = coal.Transform3s()
             tf.setTranslation(point)
             out = coal.DistanceResult()
             gap = coal.distance(bvh, coal.Transform3s(), coal.Sphere(0.0), tf, coal.DistanceRequest(), out)
             assert gap <= LOADED_GAP_TOLERANCE
+            # In the friction cone about the normal of the face it touches (the terrain is
+            # below: the face normal's upward orientation), not only about the smoothed one.
+            n = face_normal[out.b1] * np.sign(face_normal[out.b1][2])
+            f_n = force @ n
+            assert np.linalg.norm(force - f_n * n) - mu * f_n <= 1e-6 * W
     assert res.verification["widest_loaded_gap_exact"] <= LOADED_GAP_TOLERANCE

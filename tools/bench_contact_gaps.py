@@ -12,6 +12,13 @@ environment has exact mesh distances, on those), not from the solver's numbers.
     python tools/bench_contact_gaps.py [--builtin all|a,b] [--paper a,b] [--models DIR]
 
 The goal of issue 12 is a widest loaded gap of at most 5e-5 m on every task.
+
+On mesh environments it also reports ``face_cone_excess_N``: the largest ``|f_t| - mu f_n``
+of a loaded contact force about the normal of the mesh *face* nearest the contact point
+(found here with Coal's own call, on the contact's environment part), and
+``face_normal_angle_rad``, the largest angle between that normal and the contact normal of
+:mod:`stocs_pin.geometry.exact` that the homotopy works with (interpolated across smooth
+edges, rounded at convex creases; the solver's final pass and ``verify`` use the faces').
 """
 
 from __future__ import annotations
@@ -60,16 +67,76 @@ def loaded_gaps(problem, result, cloud) -> tuple[float, float, float | None]:
     return widest, force, widest_exact
 
 
+def _mesh_distances(env) -> list:
+    """The exact mesh queries (:class:`~stocs_pin.geometry.exact.MeshDistance`) behind ``env``
+    and its contact parts (grids with a mesh attached, mesh patches)."""
+    found, todo = [], [env, *getattr(env, "contact_parts", ())]
+    while todo:
+        field = todo.pop()
+        for attr in ("exact", "distance_to_patch"):
+            mesh = getattr(field, attr, None)
+            if mesh is not None and all(mesh is not m for m in found):
+                found.append(mesh)
+        todo.extend(f for f in (getattr(field, "whole", None),) if f is not None)
+    return found
+
+
+def face_cone_excess(problem, result, cloud) -> tuple[float | None, float | None]:
+    """(largest cone excess about the nearest face's normal, N; largest angle between that
+    normal and the contact normal, rad) over the loaded contacts; (None, None) without a mesh."""
+    import coal
+
+    env = problem.environment
+    parts = getattr(env, "contact_parts", ())
+    per_part = [_mesh_distances(part) for part in parts] if len(parts) > 1 else [_mesh_distances(env)]
+    if not any(per_part):
+        return None, None
+    contact_parts = getattr(result, "contact_parts", None)
+    refined = getattr(result, "refined_points", None)
+    if refined is not None and len(refined):
+        cloud = np.vstack([cloud, refined])
+    mu, excess, angle = problem.friction, 0.0, 0.0
+    request, origin, point = coal.DistanceRequest(), coal.Transform3s(), coal.Sphere(0.0)
+    for t, (X, idx, f) in enumerate(zip(result.poses, result.contact_indices, result.contact_forces)):
+        f = np.asarray(f, dtype=np.float64).reshape(-1, 3)
+        loaded = np.linalg.norm(f, axis=1) > LOADED_FRACTION * problem.weight
+        if not loaded.any():
+            continue
+        p = cloud[np.asarray(idx)[loaded]] @ X.rotation.T + X.translation
+        part_of = (np.asarray(contact_parts[t])[loaded] if contact_parts is not None and len(per_part) > 1
+                   else np.zeros(len(p), dtype=np.int64))
+        for x, force, j in zip(p, f[loaded], part_of):  # a handful per step (a tool)
+            field = parts[j] if len(per_part) > 1 else env
+            n_used = field.evaluate_exact(x[None])[1][0]  # the solver's smoothed contact normal
+            best = (np.inf, None)
+            for mesh in per_part[j]:
+                placement = coal.Transform3s()
+                placement.setTranslation(x)
+                res = coal.DistanceResult()
+                d = coal.distance(mesh.bvh, origin, point, placement, request, res)
+                if d < best[0]:
+                    best = (d, mesh.face_normals[res.b1])
+            if best[1] is None:  # a primitive part: its normal is exact
+                continue
+            n = best[1] if best[1] @ n_used >= 0 else -best[1]
+            fn = float(force @ n)
+            excess = max(excess, float(np.linalg.norm(force - fn * n)) - mu * fn)
+            angle = max(angle, float(np.arccos(np.clip(n @ n_used, -1.0, 1.0))))
+    return excess, angle
+
+
 def run(label: str, problem, cloud, options, **kwargs) -> dict:
     t0 = time.perf_counter()
     result = solve(problem, cloud, options, **kwargs)
     wall = time.perf_counter() - t0
     gap, gap_force, gap_exact = loaded_gaps(problem, result, cloud)
     failures = list(result.verification.get("failures", []))
+    cone_face, angle_face = face_cone_excess(problem, result, cloud)
     return dict(task=label, time_s=round(wall, 3), status=result.status, success=bool(result.success),
                 outer=result.outer_iterations, qps=int(sum(i.sqp_iterations for i in result.iterations)),
                 widest_loaded_gap_m=gap, gap_force_N=gap_force, gap_force_of_weight=gap_force / problem.weight,
-                widest_loaded_gap_exact_m=gap_exact, check_failures=failures)
+                widest_loaded_gap_exact_m=gap_exact, face_cone_excess_N=cone_face,
+                face_normal_angle_rad=angle_face, check_failures=failures)
 
 
 def main(argv=None) -> int:

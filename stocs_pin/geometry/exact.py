@@ -202,9 +202,10 @@ class MeshDistance:
         self._request = coal.DistanceRequest()
         self._identity = coal.Transform3s()
 
-    def nearest(self, points: np.ndarray):
+    def nearest(self, points: np.ndarray, face_normals: bool = False):
         """``(distance (n,), nearest point (n, 3), pseudo-normal of its feature (n, 3),
-        contact normal (n, 3))`` (see :meth:`_feature_normals`)."""
+        contact normal (n, 3))`` (see :meth:`_feature_normals`); with ``face_normals`` the
+        contact normal is the normal of the nearest point's face, unsmoothed."""
         coal = self._coal
         p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         n = len(p)
@@ -219,7 +220,8 @@ class MeshDistance:
             q[i] = res.getNearestPoint1()
             tri[i] = res.b1
         d = np.linalg.norm(p - q, axis=1)
-        return (d, q, *self._feature_normals(q, tri))
+        pseudo, contact = self._feature_normals(q, tri)
+        return d, q, pseudo, (self.face_normals[tri] if face_normals else contact)
 
     def _feature_normals(self, q: np.ndarray, tri: np.ndarray):
         """Per nearest point: the pseudo-normal of its feature (face, edge or vertex), for
@@ -271,15 +273,19 @@ class MeshDistance:
         smooth = _unit(phong + np.einsum("ne,nej->nj", w, self.across_normals[tri]))
         return pseudo, smooth
 
-    def signed(self, points: np.ndarray, grid_phi: np.ndarray, grid_grad: np.ndarray, sure: float):
+    def signed(self, points: np.ndarray, grid_phi: np.ndarray, grid_grad: np.ndarray, sure: float,
+               face_normals: bool = False):
         """Exact signed distance and gradient ``(phi (n,), grad (n, 3))``.
 
         The sign is the grid's where ``|grid_phi| > sure``; nearer the surface it is that of
         ``(p - q) . n`` with ``n`` the pseudo-normal of the nearest feature, oriented
-        along the grid gradient.
+        along the grid gradient. Near the surface the gradient blends into the contact
+        normal, or with ``face_normals`` into the normal of the nearest face (the mesh's
+        own, for the final pass of the solver and for the check: see
+        :attr:`~stocs_pin.sqp.ScholtesOptions.face_normal_pass`).
         """
         p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
-        d, q, normal, contact = self.nearest(p)
+        d, q, normal, contact = self.nearest(p, face_normals)
         flip = np.einsum("ij,ij->i", normal, grid_grad) < 0
         normal = np.where(flip[:, None], -normal, normal)
         contact = np.where(flip[:, None], -contact, contact)

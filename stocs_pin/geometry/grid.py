@@ -212,10 +212,12 @@ class GridSDF(SignedDistanceField):
         self.exact = MeshDistance(vertices, faces)
         return self
 
-    def evaluate_exact(self, points):
+    def evaluate_exact(self, points, face_normals: bool = False):
         """Exact signed distance to the attached mesh (:mod:`stocs_pin.geometry.exact`),
         with the grid as sign oracle away from the surface; the interpolation if no mesh
-        is attached or beyond the grid's box (where the bake's extrapolation applies)."""
+        is attached or beyond the grid's box (where the bake's extrapolation applies).
+        ``face_normals``: near the surface the gradient is the nearest face's normal, not
+        the smoothed contact normal (:meth:`~stocs_pin.geometry.exact.MeshDistance.signed`)."""
         p = as_points(points)
         phi, grad = self._interpolate(p, True)
         if self.exact is None or not len(p):
@@ -225,7 +227,7 @@ class GridSDF(SignedDistanceField):
             return phi, grad
         rows = np.flatnonzero(inside_box)
         sure = 2.0 * np.sqrt(3.0) * self.resolution
-        ephi, egrad = self.exact.signed(p[rows], phi[rows], grad[rows], sure)
+        ephi, egrad = self.exact.signed(p[rows], phi[rows], grad[rows], sure, face_normals)
         phi, grad = phi.copy(), grad.copy()
         phi[rows], grad[rows] = ephi, egrad
         return phi, grad

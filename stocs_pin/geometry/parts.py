@@ -299,7 +299,7 @@ class MeshPatch(SignedDistanceField):
         self.resolution = float(getattr(whole, "resolution", 0.0))
         self.hessian_step = 1e-6
 
-    def evaluate(self, points):
+    def evaluate(self, points, face_normals: bool = False):
         p = as_points(points)
         if not len(p):
             return np.zeros(0), np.zeros((0, 3))
@@ -307,10 +307,10 @@ class MeshPatch(SignedDistanceField):
         # from the patch's own pseudo-normals (grid gradient zero: no re-orientation).
         outside = self.whole.evaluate_exact(p)[0] > 0.0
         forced = np.where(outside, 1.0, 0.0)
-        return self.distance_to_patch.signed(p, forced, np.zeros_like(p), 0.5)
+        return self.distance_to_patch.signed(p, forced, np.zeros_like(p), 0.5, face_normals)
 
-    def evaluate_exact(self, points):
-        return self.evaluate(points)
+    def evaluate_exact(self, points, face_normals: bool = False):
+        return self.evaluate(points, face_normals)
 
     def distance(self, points):
         return self.evaluate(points)[0]
@@ -345,8 +345,8 @@ class MeshPartition(SignedDistanceField):
     def distance(self, points):
         return self.whole.distance(points)
 
-    def evaluate_exact(self, points):
-        return self.whole.evaluate_exact(points)
+    def evaluate_exact(self, points, face_normals: bool = False):
+        return self.whole.evaluate_exact(points, face_normals)
 
     def hessian(self, points):
         return self.whole.hessian(points)

@@ -114,12 +114,14 @@ class SignedDistanceField(abc.ABC):
         """Return ``phi`` only, shape (n,). Subclasses may override with a cheaper path."""
         return self.evaluate(points)[0]
 
-    def evaluate_exact(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate_exact(self, points: np.ndarray, face_normals: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """``(phi, grad)`` as exact as the field knows its geometry: what the inner problem
         uses for its index points. Primitives are exact already; a baked grid with its mesh
         attached answers with exact point-to-mesh distances
         (:meth:`~stocs_pin.geometry.grid.GridSDF.evaluate_exact`), while :meth:`evaluate`
-        stays the fast broad phase over dense clouds."""
+        stays the fast broad phase over dense clouds. ``face_normals``: on a mesh, the
+        gradient at the surface is the nearest face's normal instead of the smoothed
+        contact normal (primitives have no other)."""
         return self.evaluate(points)
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
@@ -396,12 +398,12 @@ class Union(SignedDistanceField):
     def evaluate(self, points):
         return self._min_of(points, exact=False)
 
-    def evaluate_exact(self, points):
-        return self._min_of(points, exact=True)
+    def evaluate_exact(self, points, face_normals: bool = False):
+        return self._min_of(points, exact=True, face_normals=face_normals)
 
-    def _min_of(self, points, exact: bool):
+    def _min_of(self, points, exact: bool, face_normals: bool = False):
         p = as_points(points)
-        results = [part.evaluate_exact(p) if exact else part.evaluate(p) for part in self.parts]
+        results = [part.evaluate_exact(p, face_normals) if exact else part.evaluate(p) for part in self.parts]
         phis = np.stack([r[0] for r in results])  # (k, n)
         grads = np.stack([r[1] for r in results])  # (k, n, 3)
         k = phis.argmin(axis=0)
