@@ -241,8 +241,10 @@ FINISH_WINDOW = 3
 FINISH_RATE = 0.5
 
 #: QPs the final pass about the mesh faces' normals may take
-#: (:attr:`ScholtesOptions.face_normal_pass`). From converged plans it took 0-4 on the
-#: built-in and paper tasks (README: "Friction cones about the mesh's faces").
+#: (:attr:`ScholtesOptions.face_normal_pass`), past the budget if need be. From converged
+#: plans it took 0-5 per inner solve on the built-in and paper tasks (README: "Friction
+#: cones about the mesh's faces"); where it fails (box_ledge seed 3) it converges
+#: linearly, and 20 QPs were not enough either.
 FACE_PASS_QPS = 6
 
 
@@ -296,8 +298,8 @@ class SQPOptions:
 
     Attributes:
         max_iterations: total QP budget of one :meth:`SQPSolver.solve`. Default 60. (A
-            final stage still converging fast when it runs out may take up to
-            :data:`FINISH_EXTRA` more.)
+            final stage or polishing still converging fast when it runs out may take up to
+            :data:`FINISH_EXTRA` more, and the face-normal pass up to :data:`FACE_PASS_QPS`.)
         tolerance: final feasibility tolerance on the largest scaled constraint violation
             (rows are divided by the weight m g, weight x object size, object size, ...).
             Default 1e-8.
@@ -423,6 +425,10 @@ class SQPResult:
     out_of_budget: bool = False
     """A :attr:`Status.RELAXED` solve whose tighter stage (or polishing) was stopped by the
     QP budget, not by failing: resuming at ``eps`` with more QPs may still reach eps_min."""
+    face_normal_pass: bool | None = None
+    """Whether the final pass about the mesh faces' normals converged (then
+    ``workspace.face_normals`` is left on, and the iterate's frames are the faces'); None if
+    it did not run (off, or the solve did not converge at eps_min)."""
 
     @property
     def converged(self) -> bool:
@@ -678,7 +684,8 @@ class SQPSolver:
                 one (for a start known to linearise infeasibly: proving that costs the
                 plain QP its iteration cap).
             workspace: the workspace of ``mpcc`` to work in (default: a new one); the
-                result's ``workspace`` is the one used.
+                result's ``workspace`` is the one used (its ``face_normals`` left on when the
+                face-normal pass converged: :attr:`SQPResult.face_normal_pass`).
         """
         opts = self.options
         budget = opts.max_iterations if max_iterations is None else int(max_iterations)
@@ -737,9 +744,11 @@ class SQPSolver:
                     break
                 # A wrong guess (infeasible, or not converged in its budget): go on down the
                 # schedule from the unpolished iterate.
-        face_note = ""
+        face_pass, face_qps = None, 0
         if opts.scholtes.face_normal_pass and status is Status.CONVERGED and eps == schedule[-1]:
-            it, face_note = self._face_normal_pass(mpcc, ws, it, eps, run)
+            used = run.used
+            it, face_pass = self._face_normal_pass(mpcc, ws, it, eps, run)
+            face_qps = run.used - used
         t0 = time.perf_counter()
         mpcc.refresh_frames(ws, it)
         res = residuals(mpcc, ws, it, eps)
@@ -748,22 +757,31 @@ class SQPSolver:
         timings.other = max(0.0, time.perf_counter() - t_start - timings.qp - timings.assembly)
         if polished:
             message = "polished: pinned pairs exact, the others within eps_min"
-        message += face_note
-        return SQPResult(status, it, run.used, eps, res, timings, run.history, message, ws, out_of_budget)
+            if face_pass and face_qps:
+                message = (f"polished, then {face_qps} QP(s) about the mesh faces' normals: every pair "
+                           f"within eps_min")
+        if face_pass is False:
+            message += (f"; the pass about the mesh faces' normals did not converge in "
+                        f"{FACE_PASS_QPS} QPs (the frames stay the smoothed contact normals)")
+        return SQPResult(status, it, run.used, eps, res, timings, run.history, message, ws, out_of_budget,
+                         face_pass)
 
     def _face_normal_pass(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate, eps: float,
-                          run: _Run) -> tuple[Iterate, str]:
+                          run: _Run) -> tuple[Iterate, bool]:
         """The final pass of :attr:`ScholtesOptions.face_normal_pass` from the converged
-        ``it``: ``(iterate, "")`` with ``ws.face_normals`` left on if it converges, else
-        ``(it, note)`` with the smoothed frames back. Primitives and faces away from smooth
-        edges and convex creases have the same frames either way: no QP."""
+        ``it``: ``(iterate, True)`` with ``ws.face_normals`` left on if it converges, else
+        ``(it, False)`` with the smoothed frames back. Primitives and faces away from smooth
+        edges and convex creases have the same frames either way: no QP. Its QPs may go
+        past the budget (at most FACE_PASS_QPS)."""
         ws.face_normals = True
-        status, message, out = self._run_stage(mpcc, ws, it, eps, self.options.tolerance, run,
-                                               limit=FACE_PASS_QPS, past_budget=True)
-        if status is Status.CONVERGED:
-            return out, ""
-        ws.face_normals = False
-        return it, f"; the pass about the mesh's face normals did not converge ({message})"
+        converged = False
+        try:
+            status, _, out = self._run_stage(mpcc, ws, it, eps, self.options.tolerance, run,
+                                             limit=FACE_PASS_QPS, past_budget=True)
+            converged = status is Status.CONVERGED
+        finally:
+            ws.face_normals = converged
+        return (out, True) if converged else (it, False)
 
     @staticmethod
     def _polish_mask(mpcc: InnerMPCC, it: Iterate) -> np.ndarray:
@@ -814,10 +832,10 @@ class SQPSolver:
 
     @staticmethod
     def _finishing(violations: list[float], run: _Run) -> bool:
-        """Whether an out-of-budget final stage may take one more QP: fewer than
-        FINISH_EXTRA past the budget, and each of its last FINISH_WINDOW QPs (``violations``
-        holds the violation before each QP of the stage and the current one) cut the
-        violation by FINISH_RATE or more."""
+        """Whether an out-of-budget final stage (or polishing past its rounds) may take one
+        more QP: fewer than FINISH_EXTRA past the budget, and each of its last FINISH_WINDOW
+        QPs or rounds (``violations`` holds the violation before each and the current one)
+        cut the violation by FINISH_RATE or more."""
         if run.used >= run.budget + FINISH_EXTRA or len(violations) <= FINISH_WINDOW:
             return False
         recent = np.asarray(violations[-FINISH_WINDOW - 1:])
@@ -838,8 +856,8 @@ class SQPSolver:
         while True:
             # Past the rounds or the QP budget, a round is taken only while polishing converges
             # (:meth:`_finishing`: each of the last rounds cut the violation by half or more).
-            finishing = rounds >= self.options.scholtes.polish_iterations or run.used >= run.budget
-            if finishing and not self._finishing(violations, run):
+            overtime = rounds >= self.options.scholtes.polish_iterations or run.used >= run.budget
+            if overtime and not self._finishing(violations, run):
                 break
             rounds += 1
             shed = self._shed_loads(mpcc, ws, it)
@@ -849,7 +867,7 @@ class SQPSolver:
                 ws.fixed_zero = self._polish_mask(mpcc, it)
             try:
                 status, _, it = self._run_stage(mpcc, ws, it, eps_min, self.options.tolerance, run, limit=1,
-                                                past_budget=finishing)
+                                                past_budget=overtime)
             finally:
                 ws.fixed_zero = None
             if status is not Status.ITERATION_LIMIT:
@@ -964,8 +982,9 @@ class SQPSolver:
         the stall test also stops runs of plain QPs: a relaxation the SQP cannot reach in a
         few QPs it does not reach in many (:data:`TIGHTENING_DECREASE`), and the caller keeps
         the looser solution. With ``finish`` (the final stage) a stage that is converging
-        when the budget runs out may finish (:data:`FINISH_EXTRA`); ``past_budget`` lets a
-        polishing round that its caller found converging take its QP past the budget.
+        when the budget runs out may finish (:data:`FINISH_EXTRA`); ``past_budget`` lets the
+        call take QPs past the budget (a polishing round that its caller found converging,
+        and the face-normal pass; both pass a ``limit``).
 
         Returns ``(status, message, iterate)``; ``run`` accumulates counts and timings.
         """

@@ -560,6 +560,9 @@ def solve(
                 # eps_min (_verified), which certifies the physics the same way.
                 status, success = sqp_res.status, True
                 message = "converged" if sqp_res.converged else f"inner solve {sqp_res.message}"
+                if sqp_res.face_normal_pass is False:
+                    message += (" (the pass about the mesh faces' normals did not converge: the "
+                                "forces lie in the cones of the smoothed contact normals)")
                 break
             # Samples between the cloud points penetrate: they join the cloud and the index
             # sets (the next oracle round sees the sets grown and rebuilds the problem).

@@ -24,6 +24,10 @@ Checks (units in brackets; each has a tolerance in :class:`Tolerances`)
 ``twist_linear/angular`` the result's twists against finite differences of the poses
                          [m/s, rad/s]
 ``*_bound``              velocity, angular velocity, force and position bounds (excess) [SI]
+                         (the normal force components of ``complementarity``, ``dissipation``
+                         and the force bound are about the same normal as the cone: on a
+                         mesh, the nearest face's; at an edge or vertex Coal's tie-break
+                         picks one of its faces)
 ``start/goal_error``     ``max(|x - x_ref|_inf, |log3(R_ref^T R)|_inf)`` [m and rad]
 ``reported_points``      result's world points against the rebuilt ones [m]
 ``widest_loaded_gap``    largest ``phi`` at a contact point whose force exceeds 1 % of the

@@ -172,6 +172,8 @@ def test_smooth_corner_normals_do_not_depend_on_the_chunk():
     whole = smooth_corner_normals(v, f, n, corner_angles(v[f]), crease=0.1)
     small = smooth_corner_normals(v, f, n, corner_angles(v[f]), crease=0.1, chunk=50)
     np.testing.assert_allclose(small, whole, atol=1e-14)
+    one = smooth_corner_normals(v, f, n, corner_angles(v[f]), crease=0.1, chunk=1)  # one corner a chunk
+    np.testing.assert_allclose(one, whole, atol=1e-14)
     assert not np.allclose(whole, np.repeat(n[:, None], 3, axis=1))  # it smooths something
 
 
@@ -192,3 +194,23 @@ def test_face_normals_mode_gives_the_nearest_face_normal():
     np.testing.assert_array_equal(phi_f, phi)  # the same exact distance
     np.testing.assert_allclose(face, outward, atol=1e-3)  # the face's normal (1 um into the blend)
     assert np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", smooth, face), -1, 1))).max() > 0.1
+
+
+def test_contact_normals_do_not_jump_across_a_concave_smooth_edge():
+    """Inside the bowl (concave edges of 0.017-0.02 rad, below SMOOTH_EDGE_ANGLE; concave
+    edges are never rounded), a point touching the midpoint of an inner edge, moved 2 um
+    across it, keeps its contact normal; the two faces' normals differ by the dihedral."""
+    bowl = shapes.bowl()
+    grid = GridSDF.from_mesh(bowl, 0.01, use_cache=False).attach_mesh(bowl.vertices, bowl.faces)
+    dist = grid.exact
+    n, across, convex = dist.face_normals, dist.across_normals, dist.convex_edges
+    dihedral = np.arccos(np.clip(np.einsum("fj,fej->fe", n, across), -1, 1))
+    f0, e0 = np.argwhere(~convex & (dihedral > 0.01) & (dihedral < 0.05))[0]
+    a = bowl.vertices[bowl.faces[f0, e0]]
+    b = bowl.vertices[bowl.faces[f0, (e0 + 1) % 3]]
+    mid = 0.5 * (a + b)
+    inward = _unit_vec(bowl.vertices[bowl.faces[f0]].mean(axis=0) - mid)
+    _, outward = grid.evaluate_exact(mid[None])
+    points = np.array([mid + 1e-6 * inward, mid - 1e-6 * inward]) + 1e-6 * outward
+    _, g = grid.evaluate_exact(points)
+    assert np.arccos(np.clip(g[0] @ g[1], -1, 1)) < 2e-3 < dihedral[f0, e0]

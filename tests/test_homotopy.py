@@ -500,5 +500,6 @@ def test_a_face_normal_pass_that_fails_keeps_the_converged_plan_and_says_so(monk
 
     assert passes == [(pytest.approx(1e-6), FACE_PASS_QPS)]
     assert res.converged and not res.workspace.face_normals
-    assert "face normals did not converge (forced failure)" in res.message
+    assert "the pass about the mesh faces' normals did not converge" in res.message
+    assert res.face_normal_pass is False
     np.testing.assert_array_equal(res.iterate.values, plain.iterate.values)

@@ -43,6 +43,63 @@ def test_mesh_task_solves_and_the_physics_holds(solved):
     assert phys.start_error <= pb.start_tolerance + 1e-9 and phys.goal_error <= pb.goal_tolerance + 1e-9
 
 
+def test_loaded_forces_lie_in_the_cones_of_the_faces_they_touch(solved):
+    """Recomputed with Coal's own call on each task's meshes (not the solver's contact
+    normals, which are smoothed): every loaded force lies in the friction cone about the
+    normal of the face nearest its contact point (where that point lies on a face)."""
+    import coal
+
+    task, options, result = solved
+    pb = task.problem
+
+    def bvh_of(vertices, faces):
+        bvh = coal.BVHModelOBBRSS()
+        v, f = np.ascontiguousarray(vertices, float), np.ascontiguousarray(faces, np.int64)
+        bvh.beginModel(len(f), len(v))
+        bvh.addVertices(v)
+        bvh.addTriangles(f)
+        bvh.endModel()
+        normal = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        return [(bvh, normal / np.linalg.norm(normal, axis=1, keepdims=True))]
+
+    # The triangles of each contact part (a convex patch's own, or a component's mesh).
+    parts = pb.environment.contact_parts
+    if len(parts) > 1:
+        geometry = [getattr(q, "distance_to_patch", None) or getattr(q, "exact", None) for q in parts]
+        meshes = [bvh_of(g.vertices, g.faces) if g is not None else [] for g in geometry]
+    else:
+        meshes = [sum((bvh_of(e.mesh.vertices, e.mesh.faces) for e in task.environment_parts), [])]
+    cloud = result.solver_cloud(task.points)
+    checked = 0
+    for t, (X, idx, forces) in enumerate(zip(result.poses, result.contact_indices, result.contact_forces)):
+        loaded = np.linalg.norm(forces, axis=1) > 1e-2 * pb.weight
+        world = cloud[np.asarray(idx)[loaded]] @ X.rotation.T + X.translation
+        part_of = (np.asarray(result.contact_parts[t])[loaded] if len(parts) > 1
+                   else np.zeros(len(world), dtype=np.int64))
+        for point, force, j in zip(world, np.asarray(forces)[loaded], part_of):  # a handful per step
+            tf = coal.Transform3s()
+            tf.setTranslation(point)
+            best = None
+            for bvh, normal in meshes[j]:  # the nearest face of the contact's own part
+                res = coal.DistanceResult()
+                d = coal.distance(bvh, coal.Transform3s(), coal.Sphere(0.0), tf, coal.DistanceRequest(), res)
+                if best is None or d < best[0]:
+                    best = (d, normal[res.b1], np.asarray(res.getNearestPoint1()))
+            if best is None:  # a primitive part: nothing smoothed there
+                continue
+            _, n, q = best
+            outward = (parts[j] if len(parts) > 1 else pb.environment).evaluate_exact(point[None])[1][0]
+            n = n if outward @ n >= 0 else -n
+            f_n = force @ n
+            # On a face (p - q along its normal), not at an edge or a vertex, where the
+            # normal cone is wider.
+            offset = point - q
+            if np.linalg.norm(offset - (offset @ n) * n) <= 1e-6 * np.linalg.norm(offset) + 1e-15:
+                assert np.linalg.norm(force - f_n * n) - pb.friction * f_n <= 1e-6 * pb.weight
+                checked += 1
+    assert checked > 0
+
+
 def test_whole_cloud_stays_out_of_the_exact_mesh(solved):
     task, options, result = solved
     env = task.problem.environment
@@ -215,7 +272,9 @@ def test_a_final_stage_converging_when_the_budget_ends_may_finish(monkeypatch):
     no_pass = dataclasses.replace(options, sqp=dataclasses.replace(
         options.sqp, scholtes=dataclasses.replace(options.sqp.scholtes, face_normal_pass=False)))
     result = solve_task(task, no_pass)
-    assert result.message.startswith("converged"), result.message
+    assert result.message.startswith("converged"), result.message  # the SQP converged at eps_min
+    # True contact: no load across a gap (only the cones about the faces' normals fail).
+    assert not any(f.startswith("widest_loaded_gap") for f in result.verification["failures"])
     first = result.iterations[0]
     assert options.inner_iterations < first.sqp_iterations <= options.inner_iterations + sqp.FINISH_EXTRA
     assert first.sqp_status == "converged"

@@ -92,9 +92,7 @@ def face_cone_excess(problem, result, cloud) -> tuple[float | None, float | None
     if not any(per_part):
         return None, None
     contact_parts = getattr(result, "contact_parts", None)
-    refined = getattr(result, "refined_points", None)
-    if refined is not None and len(refined):
-        cloud = np.vstack([cloud, refined])
+    cloud = result.solver_cloud(cloud)
     mu, excess, angle = problem.friction, 0.0, 0.0
     request, origin, point = coal.DistanceRequest(), coal.Transform3s(), coal.Sphere(0.0)
     for t, (X, idx, f) in enumerate(zip(result.poses, result.contact_indices, result.contact_forces)):

@@ -44,8 +44,13 @@ FEATURE_TOLERANCE = 1e-9
 #: cylinder_curve takes 6 / 10 / 13 QPs at 0.05 / 0.1 / 0.2 (6 with creases only), box_bowl
 #: 8 at all three (6 with creases only), sofa_pillow 83 at 0.05 and 100 at 0.1 (88 with
 #: creases only), plate_plate 11 at 0.05. Every edge of the built-in box-like meshes and
-#: the 15 deg slope (0.26 rad) stay creases. The normal differs from the face normal by
-#: less than this angle.
+#: the 15 deg slope (0.26 rad) stay creases. Away from convex creases the normal differs
+#: from the face normal by less than this angle (within ``blend`` of a rounded crease, by
+#: up to half the crease's angle). Known limits: a corner takes the faces within this angle
+#: of its *own* face's normal, not a smoothing group flooded across smooth edges, so two
+#: neighbours can take different sets at a shared vertex and the normal can jump there (by
+#: less than this angle); and at a convex crease beside a smooth region the rounding adds
+#: the flat normal of the face across, which differs from its Phong normal by as much.
 SMOOTH_EDGE_ANGLE = 0.05
 
 
@@ -104,7 +109,7 @@ def corner_angles(triangles: np.ndarray) -> np.ndarray:
 
 
 def smooth_corner_normals(vertices: np.ndarray, faces: np.ndarray, face_normals: np.ndarray,
-                          corner_angles: np.ndarray, crease: float = SMOOTH_EDGE_ANGLE,
+                          angles: np.ndarray, crease: float = SMOOTH_EDGE_ANGLE,
                           chunk: int = 1 << 21) -> np.ndarray:
     """Per face corner (m, 3, 3): the angle-weighted mean normal of the faces at that corner's
     vertex whose normal lies within ``crease`` rad of the face's own (the face included), so
@@ -122,11 +127,11 @@ def smooth_corner_normals(vertices: np.ndarray, faces: np.ndarray, face_normals:
     per = counts[vertex[order]]  # the fan size of each sorted incidence
     cos_crease = np.cos(crease)
     acc = np.zeros((3 * m, 3))
-    weight = np.asarray(corner_angles, dtype=np.float64).ravel()
+    weight = np.asarray(angles, dtype=np.float64).ravel()  # the corners' interior angles
     normal_of = np.repeat(np.asarray(face_normals, dtype=np.float64), 3, axis=0)  # per incidence
     ends = np.cumsum(per)
     lo = 0
-    while lo < 3 * m:  # chunks of whole fans' pairs, not a loop over points
+    while lo < 3 * m:  # chunks of whole corners' pairs (a fan may span two), not a loop over points
         hi = int(np.searchsorted(ends, ends[lo - 1] + chunk if lo else chunk, side="right"))
         hi = max(hi, lo + 1)
         sizes = per[lo:hi]
@@ -233,10 +238,11 @@ class MeshDistance:
         continuously across smooth edges (a tessellated curved surface). The sum runs over
         the face's convex creases ``e`` with the normals ``n_e`` of the faces across them
         and weights ``w_e = max(0, 1 - s_e / r)`` (``s_e`` the in-plane distance of q to
-        the edge, ``r`` the face's rounding radius): at such an edge it is the edge's
-        pseudo-normal seen from either face, at a box corner the corner's diagonal, and the
-        face normal beyond ``r`` from it. Concave creases are not rounded (a box beside a
-        wall keeps the floor's normal).
+        the edge, ``r`` the face's rounding radius): at such an edge between flat faces it
+        is the edge's pseudo-normal seen from either face, at a box corner the corner's
+        diagonal, and the face normal beyond ``r`` from it (beside a smooth region, see
+        :data:`SMOOTH_EDGE_ANGLE`'s known limits). Concave creases are not rounded (a box
+        beside a wall keeps the floor's normal).
         """
         corners = self.vertices[self.faces[tri]]  # (n, 3, 3)
         a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
