@@ -47,6 +47,7 @@ import scipy.sparse as sp
 
 from . import constraints
 from .constraints import ANG, DX, INF, OMEGA, VEL, RowLayout, skew
+from .geometry.sdf import exact_by_part
 from .problem import TrajectoryProblem
 
 __all__ = ["INF", "InnerMPCC", "Iterate", "MPCCWorkspace", "VariableLayout", "helper_axes", "pyramid_edges",
@@ -557,13 +558,7 @@ class InnerMPCC:
         ``face_normals`` the gradient at a mesh is its nearest face's normal)."""
         if self.part is None:
             return self.problem.environment.evaluate_exact(world, face_normals)
-        phi = np.empty(len(world))
-        grad = np.empty((len(world), 3))
-        for j, part in enumerate(self.environment_parts):  # a handful of parts
-            rows = np.flatnonzero(self.part == j)
-            if len(rows):
-                phi[rows], grad[rows] = part.evaluate_exact(world[rows], face_normals)
-        return phi, grad
+        return exact_by_part(self.environment_parts, world, self.part, face_normals)
 
     def index_penetration(self, it: Iterate) -> float:
         """Deepest penetration of the index points into the environment at ``it``, m

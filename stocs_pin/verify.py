@@ -64,6 +64,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 import pinocchio as pin
 
+from .geometry.sdf import exact_by_part
 from .problem import TrajectoryProblem
 
 __all__ = [
@@ -625,12 +626,7 @@ def _contact_distances(env, points: np.ndarray, parts: np.ndarray | None):
     if len(parts) != len(points) or (len(parts) and (parts.min() < 0 or parts.max() >= len(fields))):
         raise ValueError(f"contact parts {parts.tolist()} do not match {len(points)} contacts and "
                          f"{len(fields)} environment parts")
-    phi, grad = np.empty(len(points)), np.empty((len(points), 3))
-    for j, part in enumerate(fields):  # a handful of parts
-        rows = np.flatnonzero(parts == j)
-        if len(rows):
-            phi[rows], grad[rows] = part.evaluate_exact(points[rows], face_normals=True)
-    return phi, grad
+    return exact_by_part(fields, points, parts, face_normals=True)
 
 
 def check(problem: TrajectoryProblem, result, cloud: np.ndarray, options=None, *, tolerances=None,

@@ -44,10 +44,8 @@ def loaded_gaps(problem, result, cloud) -> tuple[float, float, float | None]:
     """(widest loaded gap on the environment's distance, its force, the same on exact
     distances or None), from the poses, the cloud indices and the world forces."""
     env = problem.environment
-    # Mesh refinement appends surface samples to the cloud; the indices may refer to them.
-    refined = getattr(result, "refined_points", None)
-    if refined is not None and len(refined):
-        cloud = np.vstack([cloud, refined])
+    # Touch points and mesh refinement extend the cloud; the indices may refer to them.
+    cloud = result.solver_cloud(cloud)
     widest, force, widest_exact = 0.0, 0.0, None
     has_exact = hasattr(env, "evaluate_exact")
     for X, idx, f in zip(result.poses, result.contact_indices, result.contact_forces):

@@ -36,7 +36,21 @@ __all__ = [
     "Sphere",
     "Union",
     "as_points",
+    "exact_by_part",
 ]
+
+
+def exact_by_part(parts, points: np.ndarray, part_of: np.ndarray,
+                  face_normals: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """``(phi (n,), grad (n, 3))`` of each point to its own part: ``parts[part_of[i]]``'s
+    ``evaluate_exact`` (one batched call per part; ``face_normals`` as there)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    phi, grad = np.empty(len(points)), np.empty((len(points), 3))
+    for j, part in enumerate(parts):  # a handful of parts
+        rows = np.flatnonzero(part_of == j)
+        if len(rows):
+            phi[rows], grad[rows] = part.evaluate_exact(points[rows], face_normals)
+    return phi, grad
 
 
 def as_points(points: np.ndarray, name: str = "points") -> np.ndarray:
