@@ -243,8 +243,10 @@ FINISH_RATE = 0.5
 #: QPs the final pass about the mesh faces' normals may take
 #: (:attr:`ScholtesOptions.face_normal_pass`), past the budget if need be. From converged
 #: plans it took 0-5 per inner solve on the built-in and paper tasks (README: "Friction
-#: cones about the mesh's faces"); where it fails (box_ledge seed 3) it converges
-#: linearly, and 20 QPs were not enough either.
+#: cones about the mesh's faces"). Before its start was rebalanced and its distance rows
+#: took the faces' normals, it crept linearly where it failed (box_ledge seed 3: 20 QPs
+#: were not enough); box_ledge seeds 3, 5, 6 and plate_plate seed 3, not used to set it,
+#: now pass within it.
 FACE_PASS_QPS = 6
 
 
@@ -776,7 +778,17 @@ class SQPSolver:
         ws.face_normals = True
         converged = False
         try:
-            status, _, out = self._run_stage(mpcc, ws, it, eps, self.options.tolerance, run,
+            # Turning the frames moves each force off the balance; at fixed motion one LP
+            # finds forces in the faces' pyramids that balance (box_ledge seed 6: the pass
+            # failed in 6 QPs from the smoothed frames' forces, and converges in 2 from these).
+            # Where the frames have not turned (primitives, faces away from rounded and
+            # smooth edges) the plan stays as it is.
+            start = it
+            mpcc.refresh_frames(ws, it)
+            if self._violation(mpcc, ws, it, eps)[1] > self.options.tolerance:
+                rebalanced = self._shed_loads(mpcc, ws, it, rebalance=True)
+                start = it if rebalanced is None else rebalanced[0]
+            status, _, out = self._run_stage(mpcc, ws, start, eps, self.options.tolerance, run,
                                              limit=FACE_PASS_QPS, past_budget=True)
             converged = status is Status.CONVERGED
         finally:
@@ -878,7 +890,8 @@ class SQPSolver:
                 break
         return status, it
 
-    def _shed_loads(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate) -> tuple[Iterate, np.ndarray] | None:
+    def _shed_loads(self, mpcc: InnerMPCC, ws: MPCCWorkspace, it: Iterate,
+                    rebalance: bool = False) -> tuple[Iterate, np.ndarray] | None:
         """Move the contact load onto the points that touch, at fixed motion; pin the rest.
 
         A relaxed stage leaves forces spread over points at small gaps in inverse proportion
@@ -896,8 +909,13 @@ class SQPSolver:
         complementarity rows drop (:class:`~stocs_pin.constraints.Complementarity`), so
         their gaps may open.
 
+        With ``rebalance`` the forces also cancel each step's balance residual instead of
+        keeping it (the start of the face-normal pass, whose frames have turned), and the
+        result is returned even if no point is unloaded.
+
         Returns ``(iterate with the new forces and consistent slacks, mask of pinned
-        variables)``, or None when no point is unloaded or the LP fails.
+        variables)``, or None when no point is unloaded (without ``rebalance``) or the LP
+        fails.
         """
         L = mpcc.layout
         if not L.n_points:
@@ -905,7 +923,7 @@ class SQPSolver:
         pb = mpcc.problem
         z = it.values
         mpcc.refresh_frames(ws, it)
-        _, Jeq, _, _, _, _ = mpcc.linearize(ws, it, self.options.scholtes.eps_min)
+        ceq, Jeq, _, _, _, _ = mpcc.linearize(ws, it, self.options.scholtes.eps_min)
         es, _ = mpcc.row_scales(ws)
         k = L.n_edges
         lam_n, lam_f = L.point(L.LAM_N), L.point(L.LAM_F)
@@ -915,9 +933,12 @@ class SQPSolver:
         force = mpcc.force_scale
         bal = mpcc.rows["balance"].slice
         # Balance rows restricted to the forces (x = forces / weight); their products with
-        # the current forces are kept, so each step's balance residual is unchanged.
+        # the current forces are kept, so each step's balance residual is unchanged (or,
+        # with ``rebalance``, cancelled: the balance is linear in the forces at fixed motion).
         A = (sp.diags(es[bal]) @ Jeq[bal][:, cols]).tocsc() * force
         b = A @ (z[cols] / force)
+        if rebalance:
+            b -= es[bal] * ceq[bal]
         # Pyramids: mu lam_n - sum lam_f >= 0 per point, mu_r u_n - sum u_f >= 0 per robot contact.
         rows_c = np.concatenate([np.repeat(np.arange(n_pts), k + 1),
                                  n_pts + np.repeat(np.arange(len(robot)), k + 1)])
@@ -960,7 +981,7 @@ class SQPSolver:
             return None
         x = np.asarray(res.x)[:n]
         shed = (x[:n_pts] <= SHED_LOAD) & (gap > 0.0)
-        if not shed.any():
+        if not shed.any() and not rebalance:
             return None
         x[:n_pts][shed] = 0.0
         x[n_pts:n_pts * (k + 1)].reshape(n_pts, k)[shed] = 0.0

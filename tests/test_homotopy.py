@@ -182,9 +182,9 @@ def test_load_shedding_keeps_balance_and_cones_and_unloads_the_gaps(monkeypatch)
     seen = []
     shed_loads = SQPSolver._shed_loads
 
-    def capture(self, mpcc, ws, it):
+    def capture(self, mpcc, ws, it, **kw):
         seen.append((mpcc, ws, it.copy()))
-        return shed_loads(self, mpcc, ws, it)
+        return shed_loads(self, mpcc, ws, it, **kw)
 
     monkeypatch.setattr(SQPSolver, "_shed_loads", capture)
     task = load_builtin("box_pivot")
@@ -219,6 +219,43 @@ def test_load_shedding_keeps_balance_and_cones_and_unloads_the_gaps(monkeypatch)
     assert products(z1) <= products(z0) + SHED_LOAD * pinned.sum()
     # Before, forces of more than 1 % of the weight acted across gaps wider than 0.05 mm.
     assert np.any((z0[L.point(L.LAM_N)] > 0.01 * W) & (phi > 5e-5))
+
+
+def test_rebalancing_puts_the_forces_in_turned_pyramids_that_balance(push, monkeypatch):
+    """The start of the face-normal pass: ``_shed_loads(rebalance=True)`` at fixed motion,
+    with every contact frame turned by 0.1 rad (as a rounded edge's normal turns into its
+    face's), finds forces in the turned pyramids that cancel the balance residual the turn
+    left; recomputed here with the turned frames: balanced, in the pyramids, non-negative,
+    the motion unchanged."""
+    from stocs_pin.mpcc import helper_axes, pyramid_edges
+
+    pb, mpcc, res = push
+    refresh = mpcc.refresh_frames
+    c, s = np.cos(0.1), np.sin(0.1)
+    turn = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])  # about x: the push is along y
+
+    def turned(ws, it):
+        refresh(ws, it)
+        ws.normals = ws.normals @ turn.T
+        ws.helper_axis = helper_axes(ws.normals, ws.helper_axis)
+        ws.edges = pyramid_edges(ws.normals, pb.friction_edges, ws.helper_axis)
+
+    monkeypatch.setattr(mpcc, "refresh_frames", turned)
+    ws, it = mpcc.new_workspace(), res.iterate
+    turned(ws, it)
+    W = pb.body.mass * 9.81
+    before = np.abs(np.concatenate(mpcc.balance_residuals(ws, it), axis=1)).max()
+    assert before > 1e-3 * W  # the turn moved the forces off the balance
+    out, _ = SQPSolver()._shed_loads(mpcc, ws, it, rebalance=True)
+    for residual in mpcc.balance_residuals(ws, out):
+        np.testing.assert_allclose(residual, 0.0, atol=1e-8 * W)
+    L = mpcc.layout
+    z = out.values
+    lam_n, lam_f = z[L.point(L.LAM_N)], z[L.point(L.LAM_F)]
+    assert lam_n.min() >= -1e-12 and lam_f.min() >= -1e-12
+    assert np.all(pb.friction * lam_n - lam_f.sum(axis=1) >= -1e-9 * W)
+    motion = mpcc.motion_mask()
+    np.testing.assert_array_equal(z[motion], it.values[motion])
 
 
 def test_a_pinned_pair_drops_its_complementarity_row(push):
@@ -257,7 +294,7 @@ def test_pairs_within_compares_with_the_rows_own_eps(push):
 def test_a_wrong_polishing_guess_is_rejected_and_the_schedule_goes_on(monkeypatch):
     """Pinning every normal force at zero leaves nothing to carry the weight: the polished
     problem is infeasible, polishing is rejected, and the homotopy still converges."""
-    def no_support(self, mpcc, ws, it):
+    def no_support(self, mpcc, ws, it, **kw):
         mask = np.zeros(mpcc.layout.size, dtype=bool)
         mask[mpcc.layout.point(mpcc.layout.LAM_N)] = True
         return it, mask
@@ -452,7 +489,7 @@ def test_polishing_goes_on_past_its_rounds_only_while_it_converges(monkeypatch, 
 
     options = SQPOptions(scholtes=ScholtesOptions(polish_iterations=FINISH_WINDOW + 1))
     solver = SQPSolver(options)
-    monkeypatch.setattr(SQPSolver, "_shed_loads", lambda self, mpcc, ws, it: None)
+    monkeypatch.setattr(SQPSolver, "_shed_loads", lambda self, mpcc, ws, it, **kw: None)
     monkeypatch.setattr(SQPSolver, "_polish_mask", staticmethod(lambda mpcc, it: None))
 
     def one_round(self, mpcc, ws, it, eps, tol, run, limit=None, past_budget=False, **kw):

@@ -259,27 +259,24 @@ def test_cylinder_curve_rolls_rather_than_slides(solved):
 def test_a_final_stage_converging_when_the_budget_ends_may_finish(monkeypatch):
     """box_ledge with cloud seed 3: the first outer iteration's budget of 20 QPs ends while
     the stage at eps_min converges at about 0.2 per QP (3.3e-7 after 8 QPs). Finishing the
-    stage (sqp.FINISH_EXTRA) converges 2 QPs later. Without it the loop goes on from the
+    stage (sqp.FINISH_EXTRA) converges 2 QPs later, and the face-normal pass then moves the
+    loads 0.1-0.6 mm from the step's edge, balanced in the cones of normals rounded by up
+    to 0.68 rad, into the top face's cones (its first QP starts from forces rebalanced
+    about the faces' normals; from the rounded frames' forces it crept at 0.8 per QP and
+    did not converge in sqp.FACE_PASS_QPS). Without finishing, the loop goes on from the
     1e-4 relaxation (a relaxed solve stopped by the budget resumes) and ends relaxed in a
-    later outer iteration, which fails the true-contact check. (The finished plan then
-    fails the check too, since the face-normal pass does not converge in its
-    sqp.FACE_PASS_QPS: its loads 0.1-0.6 mm from the step's edge were balanced in the
-    cones of the rounded normals, up to 0.68 rad off the top face's.)"""
+    later outer iteration, which fails the true-contact check."""
     import stocs_pin.sqp as sqp
 
     task = load_builtin("box_ledge", seed=3)
     options = stocs_options_for(task)
-    no_pass = dataclasses.replace(options, sqp=dataclasses.replace(
-        options.sqp, scholtes=dataclasses.replace(options.sqp.scholtes, face_normal_pass=False)))
-    result = solve_task(task, no_pass)
-    assert result.message.startswith("converged"), result.message  # the SQP converged at eps_min
-    # True contact: no load across a gap (only the cones about the faces' normals fail).
-    assert not any(f.startswith("widest_loaded_gap") for f in result.verification["failures"])
+    result = solve_task(task, options)
+    assert result.success, result.message
     first = result.iterations[0]
-    assert options.inner_iterations < first.sqp_iterations <= options.inner_iterations + sqp.FINISH_EXTRA
     assert first.sqp_status == "converged"
+    budget = options.inner_iterations
+    assert budget < first.sqp_iterations <= budget + sqp.FINISH_EXTRA + sqp.FACE_PASS_QPS
     monkeypatch.setattr(sqp, "FINISH_EXTRA", 0)
-    options = no_pass
     cut = solve_task(task, options)
     assert not cut.success and cut.status == "check_failed" and cut.message.startswith("relaxed"), cut.message
 
