@@ -158,8 +158,9 @@ class Quantities:
 
     def exact_distances(self):
         """``(phi, grad)`` of the index points (exact where the environment knows how).
-        In the face-normal pass (``ws.face_normals``) the gradient is the nearest face's
-        normal, as the frames are: on a face it is the distance's own gradient, where the
+        In the face-normal pass (``ws.face_normals``) the gradient within the blend band of
+        a mesh is the nearest face's normal, as the frames are: on a face it is the
+        distance's own gradient, where the
         smoothed normal near a rounded edge is not (box_ledge: 0.68 rad off, and the pass
         crept at 0.8 per QP)."""
         if self._phi is None:

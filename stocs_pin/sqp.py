@@ -242,8 +242,8 @@ FINISH_RATE = 0.5
 
 #: QPs the final pass about the mesh faces' normals may take
 #: (:attr:`ScholtesOptions.face_normal_pass`), past the budget if need be. From converged
-#: plans it took 0-5 per inner solve on the built-in and paper tasks (README: "Friction
-#: cones about the mesh's faces"). Before its start was rebalanced and its distance rows
+#: plans it took 0-5 per inner solve on the built-in and paper tasks in the sixth session
+#: (README: "Friction cones about the mesh's faces"). Before its start was rebalanced and its distance rows
 #: took the faces' normals, it crept linearly where it failed (box_ledge seed 3: 20 QPs
 #: were not enough); box_ledge seeds 3, 5, 6 and plate_plate seed 3, not used to set it,
 #: now pass within it.
@@ -784,10 +784,12 @@ class SQPSolver:
             # Where the frames have not turned (primitives, faces away from rounded and
             # smooth edges) the plan stays as it is.
             start = it
+            t0 = time.perf_counter()
             mpcc.refresh_frames(ws, it)
             if self._violation(mpcc, ws, it, eps)[1] > self.options.tolerance:
                 rebalanced = self._shed_loads(mpcc, ws, it, rebalance=True)
                 start = it if rebalanced is None else rebalanced[0]
+            run.timings.assembly += time.perf_counter() - t0
             status, _, out = self._run_stage(mpcc, ws, start, eps, self.options.tolerance, run,
                                              limit=FACE_PASS_QPS, past_budget=True)
             converged = status is Status.CONVERGED

@@ -27,6 +27,7 @@ Two additions to the paper's loop (both can be switched off in :class:`StocsOpti
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import time
@@ -42,7 +43,7 @@ from .mpcc import InnerMPCC, Iterate
 from .oracle import ClosestPoints, OracleOptions, select, support_points
 from .problem import TrajectoryProblem
 from .provenance import Provenance
-from .sqp import IterationLog, SQPOptions, SQPSolver, Status, residuals
+from .sqp import IterationLog, SQPOptions, SQPResult, SQPSolver, Status, Timings, residuals
 from .verify import LOADED_FORCE_FRACTION, LOADED_GAP_TOLERANCE
 
 log = logging.getLogger(__name__)
@@ -125,10 +126,21 @@ class StocsOptions:
         resume_relaxed: an inner solve that ends relaxed because the QP budget stopped its
             tighter stage or its polishing (:attr:`~stocs_pin.sqp.SQPResult.out_of_budget`)
             does not end the loop while more QPs and outer iterations are to come: the next
-            outer iteration, if the oracle adds no point, starts at the relaxation reached
-            (its solution), skipping the load-shedding restart of the tighter stage (the
-            stopped stage's own progress is not kept). box_ledge seed 5 succeeds so, in 2
-            outer iterations. False ends the loop there, as the paper's. Default True.
+            outer iteration starts at the relaxation reached (its solution), skipping the
+            load-shedding restart of the tighter stage (the stopped stage's own progress is
+            not kept); points the oracle adds start without force. If the oracle added
+            points and the resumed solve fails outright (infeasible, or relaxed with QPs
+            left), the homotopy starts again from the same iterate, with the outer
+            iteration's budget once more and within the time limit, both attempts counted
+            in its log. (box_ledge seed 5 succeeded so in 2 outer iterations when only a
+            solve without added points resumed, and until the seventh session the
+            homotopy always started again when the oracle added points. Resuming then as
+            well solves box_ledge seed 4, takes sofa_pillow in 65 QPs instead of 87 and
+            plate_plate seed 3 in 58 instead of 63, and box_ledge seed 5 in 4 outer
+            iterations and 109 QPs instead of 42; the other 30 built-in and paper tasks
+            and 54 other seeded solves keep their QPs, fractal_sphere seeds 1-3 fail
+            either way.) False ends the loop there, as the paper's.
+            Default True.
         tight_restart: when the loop would end with an inner solve that stopped relaxed
             because its tighter stage failed from the looser stage's solution (not for
             want of QPs), the homotopy is started again, once, at that tighter stage, from
@@ -504,12 +516,21 @@ def solve(
         # is infeasible, and proving it costs proxsuite its iteration cap.
         start_elastic = bool(grew and not starts_over and mpcc.index_penetration(it) > 0.0)
         interrupt = _with_deadline(interrupt, t_start, opts.time_limit)
-        # A relaxed solve that the budget stopped resumes at the relaxation it reached, unless
-        # the oracle changed the problem (then the homotopy starts again).
-        resume = not grew and resumable
-        sqp_res = solver.solve(mpcc, it, workspace=ws, max_iterations=budget, interrupt=interrupt,
-                               shorten_interrupted=shorten_sinking, start_elastic=start_elastic,
-                               eps_start=sqp_res.eps if resume else restart_eps)
+        # A relaxed solve that the budget stopped resumes at the relaxation it reached, also
+        # when the oracle added points (they start without force). If the oracle added
+        # points and the resumed solve fails outright, the homotopy starts again from the
+        # same iterate (StocsOptions.resume_relaxed).
+        inner_solve = functools.partial(solver.solve, mpcc, it, workspace=ws, max_iterations=budget,
+                                        interrupt=interrupt, shorten_interrupted=shorten_sinking,
+                                        start_elastic=start_elastic)
+        helper_axis = ws.helper_axis.copy()  # the frames' tangent bases, which a solve turns
+        sqp_res = inner_solve(eps_start=sqp_res.eps if resumable else restart_eps)
+        failed_outright = sqp_res.status is Status.INFEASIBLE or (
+            sqp_res.status is Status.RELAXED and not sqp_res.out_of_budget)
+        time_left = opts.time_limit is None or time.perf_counter() - t_start < opts.time_limit
+        if resumable and grew and failed_outright and time_left:
+            ws.helper_axis = helper_axis  # start as the restart did before the first attempt
+            sqp_res = _chained(sqp_res, inner_solve(eps_start=restart_eps))
         if sqp_res.status is Status.NUMERICAL_FAILURE:
             status, message = sqp_res.status, f"inner solve failed: {sqp_res.message}"
             break
@@ -818,6 +839,15 @@ def sinking_test(closest: ClosestPoints, mpcc: InnerMPCC, limit: float, start_de
         return f"the index points are out but a cloud point is still {depth:.3g} m deep"
 
     return interrupt
+
+
+def _chained(first: SQPResult, second: SQPResult) -> SQPResult:
+    """``second``, counting the QPs, log and timings of ``first`` (a failed attempt of the same
+    outer iteration) as well."""
+    t1, t2 = first.timings, second.timings
+    timings = Timings(t1.qp + t2.qp, t1.assembly + t2.assembly, t1.other + t2.other)
+    return replace(second, iterations=first.iterations + second.iterations,
+                   log=list(first.log) + list(second.log), timings=timings)
 
 
 def _fresh_start(problem: TrajectoryProblem, cloud: np.ndarray, mpcc: InnerMPCC, n_parts: int):

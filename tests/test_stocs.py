@@ -393,6 +393,58 @@ def test_a_relaxed_solve_stopped_by_the_budget_resumes_at_its_relaxation(monkeyp
     assert not stopped.success and len(stopped.iterations) == 1, stopped.message
 
 
+def _recording_starts(monkeypatch, fail_call=None):
+    """Record ``(eps_start, eps reached, QPs, status, start values)`` of every inner solve; the inner solve number
+    ``fail_call`` (0-based) takes one QP and reports an outright failure (INFEASIBLE)."""
+    from stocs_pin.sqp import SQPSolver, Status
+
+    calls = []
+    original = SQPSolver.solve
+
+    def recording(self, mpcc, iterate, *args, **kwargs):
+        if len(calls) == fail_call:
+            out = original(self, mpcc, iterate, *args, **{**kwargs, "max_iterations": 1})
+            out = replace(out, status=Status.INFEASIBLE, out_of_budget=False)
+        else:
+            out = original(self, mpcc, iterate, *args, **kwargs)
+        calls.append((kwargs.get("eps_start"), out.eps, out.iterations, out.status, iterate.values.copy()))
+        return out
+
+    monkeypatch.setattr(SQPSolver, "solve", recording)
+    return calls
+
+
+def test_a_relaxed_solve_resumes_at_its_relaxation_when_the_oracle_adds_points(monkeypatch):
+    """box_ledge with cloud seed 4: the first inner solve ends relaxed at 1e-4 when its QP
+    budget runs out, and the oracle then adds points. The second inner solve starts at that
+    relaxation, with the new points unloaded, and reaches true contact (restarting the
+    homotopy at 1e-2 there, as the loop did before, ended relaxed and failed the check)."""
+    calls = _recording_starts(monkeypatch)
+    task = load_builtin("box_ledge", seed=4)
+    result = solve_task(task, stocs_options_for(task))
+    assert result.success, result.message
+    first, second = result.iterations[:2]
+    assert first.sqp_status == "relaxed" and second.index_points > first.index_points
+    (start1, reached1, *_), (start2, _, qps2, *_) = calls[:2]
+    assert start1 is None and start2 == reached1 < stocs_options_for(task).sqp.scholtes.eps_initial
+    assert second.sqp_iterations == qps2
+
+
+def test_a_resumed_solve_that_fails_outright_starts_the_homotopy_again(monkeypatch):
+    """The same solve with its resumed inner solve failing at once (stubbed: one QP, then
+    INFEASIBLE): the same outer iteration solves again from the same iterate, from
+    eps_initial, and its log counts the QPs of both attempts."""
+    calls = _recording_starts(monkeypatch, fail_call=1)
+    task = load_builtin("box_ledge", seed=4)
+    result = solve_task(task, stocs_options_for(task))
+    (_, reached1, *_), (start2, _, qps2, status2, from2), (start3, _, qps3, _, from3) = calls[:3]
+    assert start2 == reached1 and status2.value == "infeasible" and qps2 == 1
+    assert start3 is None  # the homotopy from eps_initial
+    np.testing.assert_array_equal(from3, from2)  # from the same iterate
+    assert result.iterations[1].sqp_iterations == qps2 + qps3
+    assert len(result.iterations[1].qps) == qps2 + qps3
+
+
 def test_a_relaxed_plan_that_slid_restarts_tighter_from_the_interpolated_poses(monkeypatch):
     """The tight restart's control flow (``StocsOptions.tight_restart``) on box_push, without
     the paper's models: the first inner solve's 1e-4 stage is made to fail, so that it ends
