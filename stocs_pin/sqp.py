@@ -243,10 +243,10 @@ FINISH_RATE = 0.5
 #: QPs the final pass about the mesh faces' normals may take
 #: (:attr:`ScholtesOptions.face_normal_pass`), past the budget if need be. From converged
 #: plans it took 0-5 per inner solve on the built-in and paper tasks in the sixth session
-#: (README: "Friction cones about the mesh's faces"). Before its start was rebalanced and its distance rows
-#: took the faces' normals, it crept linearly where it failed (box_ledge seed 3: 20 QPs
-#: were not enough); box_ledge seeds 3, 5, 6 and plate_plate seed 3, not used to set it,
-#: now pass within it.
+#: (README: "Friction cones about the mesh's faces"). Before its start was rebalanced and
+#: its distance rows took the faces' normals, it crept linearly where it failed (box_ledge
+#: seed 3: 20 QPs were not enough); box_ledge seeds 3, 5, 6 and plate_plate seed 3, not
+#: used to set it, now pass within it.
 FACE_PASS_QPS = 6
 
 
