@@ -214,3 +214,35 @@ def test_contact_normals_do_not_jump_across_a_concave_smooth_edge():
     points = np.array([mid + 1e-6 * inward, mid - 1e-6 * inward]) + 1e-6 * outward
     _, g = grid.evaluate_exact(points)
     assert np.arccos(np.clip(g[0] @ g[1], -1, 1)) < 2e-3 < dihedral[f0, e0]
+
+
+def test_face_normals_mode_gives_the_distance_gradient_beside_a_convex_edge():
+    """With ``face_normals`` a point farther than FACE_BLEND from the surface gets the
+    gradient of the exact distance, even where its nearest point lies on a convex edge and
+    Coal names the top face (box_ledge with friction 0.6: 0.2 mm off the step's side face
+    the pass had a gradient 76 deg off, and its line search stalled). The default contact
+    normal there is the rounded edge's, by design; touching points keep the face's normal."""
+    step = shapes.step(0.03, 0.5)
+    grid = GridSDF.from_mesh(step, 0.005, use_cache=False).attach_mesh(step.vertices, step.faces)
+    rng = np.random.default_rng(3)
+    y = rng.uniform(0.2, 0.8, 20)
+    # Beside the side face x = 0.5 at the top face's height, 0.05-0.5 mm off, and off the
+    # edge diagonally: their nearest point is on the edge.
+    off = rng.uniform(5e-5, 5e-4, 20)
+    beside = np.column_stack([0.5 - off, y, np.full(20, 0.03)])
+    diagonal = np.column_stack([0.5 - off / np.sqrt(2), y, 0.03 + off / np.sqrt(2)])
+    h = 1e-9  # beside points sit at the kink z = 0.03, where a central difference errs by h / off
+
+    def fd_gradient(points):
+        return np.stack([(grid.evaluate_exact(points + h * e)[0] - grid.evaluate_exact(points - h * e)[0])
+                         / (2 * h) for e in np.eye(3)], axis=1)
+
+    for points in (beside, diagonal):
+        _, grad = grid.evaluate_exact(points, face_normals=True)
+        np.testing.assert_allclose(grad, fd_gradient(points), atol=1e-5)
+    _, rounded = grid.evaluate_exact(beside)
+    assert np.einsum("ij,ij->i", rounded, fd_gradient(beside)).min() < 0.99  # not the gradient
+    # Touching the top face 0.1 mm from the edge: the face's normal in either mode.
+    touching = np.column_stack([np.full(20, 0.5001), y, np.full(20, 0.03 + 1e-7)])
+    _, face = grid.evaluate_exact(touching, face_normals=True)
+    np.testing.assert_allclose(face, np.tile([0.0, 0.0, 1.0], (20, 1)), atol=1e-6)

@@ -213,6 +213,21 @@ def test_box_ledge_overhangs_the_edge_on_the_level_alone(solved):
     assert np.allclose(phi, edge_x - outside[:, 0], atol=1e-4) and np.all(phi > 0.018), phi
 
 
+def test_with_less_friction_the_ledge_push_slides_with_saturated_friction():
+    """A held-out variant (tools/task_variants.py, ``mu06``): box_ledge with friction 0.6.
+    Its face-normal pass stalled on an unloaded point beside the step's side face whose
+    gradient was a face's normal 76 deg off the distance's, and the plan kept a contact
+    sliding with 13 % of its cone's friction (dissipation 7e-3 W, the check failed)."""
+    task = load_builtin("box_ledge")
+    task = dataclasses.replace(task, problem=dataclasses.replace(task.problem, friction=0.6))
+    options = stocs_options_for(task)
+    result = solve_task(task, options)
+    assert result.success, result.message
+    phys = check(task.problem, result, task.points, options)
+    assert phys.passes(), phys.failures()
+    assert phys.dissipation <= phys.tolerances.dissipation
+
+
 @pytest.mark.parametrize("solved", ["box_bowl"], indirect=True)
 def test_box_bowl_tilts_with_the_dish_and_rests_on_its_rim(solved):
     """The cube's tilt follows the dish's slope under it (z = 0.4 r^2: slope 0.8 (x - 0.5)),

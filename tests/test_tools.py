@@ -1,6 +1,8 @@
-"""The diagnostic tools: the static-rest LP of tools/check_rest_poses.py."""
+"""The diagnostic tools: the static-rest LP of tools/check_rest_poses.py, the plan checks of
+tools/verify_plans.py and the held-out variants of tools/task_variants.py."""
 
 import numpy as np
+import pytest
 import pinocchio as pin
 
 from stocs_pin.geometry.sdf import HalfSpace
@@ -56,3 +58,33 @@ def test_verify_plans_prints_cloud_and_mesh_penetration_per_step(load_tool, caps
     assert tool.main(["--builtin", "box_push"]) == 0
     out = capsys.readouterr().out
     assert "mesh_penetration" in out and "cloud penetration (mm)" in out and "=> PASS" in out
+
+
+def test_task_variants_round_trip_every_builtin_file_and_change_one_thing(load_tool, tmp_path):
+    """The variants' TOML writer gives back every built-in file's data, and each variant
+    changes what it says and nothing else; a pivot gets no ``short`` variant."""
+    import tomllib
+
+    from stocs_pin.tasks import builtin_tasks, load_task
+
+    tool = load_tool("task_variants")
+    files = builtin_tasks()
+    for name, path in files.items():
+        with open(path, "rb") as stream:
+            data = tomllib.load(stream)
+        assert tomllib.loads(tool.to_toml(data)) == data, name
+    with open(files["box_push"], "rb") as stream:
+        original = tool._absolute_paths(tomllib.load(stream), files["box_push"].parent)
+    for kind, key, factor in (("heavy", ("object", "mass"), 3.0), ("mu06", ("settings", "friction"), 0.6)):
+        changed = tool.VARIANTS[kind](tomllib.loads(tool.to_toml(original)))
+        assert changed[key[0]][key[1]] == pytest.approx(factor * original[key[0]][key[1]])
+        changed[key[0]][key[1]] = original[key[0]][key[1]]
+        assert changed == original
+    short = tool.VARIANTS["short"](tomllib.loads(tool.to_toml(original)))
+    start, goal = np.array(original["start"]["position"]), np.array(original["goal"]["position"])
+    np.testing.assert_allclose(short["goal"]["position"], start + 0.6 * (goal - start))
+    path = tmp_path / "box_push__short.toml"
+    path.write_text(tool.to_toml(short))
+    assert load_task(path).problem.goal.translation == pytest.approx(start + 0.6 * (goal - start))
+    with open(files["box_pivot"], "rb") as stream:
+        assert tool.VARIANTS["short"](tomllib.load(stream)) is None

@@ -1,0 +1,184 @@
+#!/usr/bin/env python3
+"""Held-out variants of the built-in tasks: does the solver hold on tasks nobody tuned on?
+
+Each built-in task file is changed in one way and solved with its own defaults
+(TAMVO+SD+TS, `stocs_options_for`); success means converged and `verify` passed, as
+everywhere. The variants:
+
+- ``heavy`` / ``light``: the object's mass x3 / x0.3 (the scaled homotopy should not care);
+- ``mu06``: the environment friction x0.6;
+- ``steps``: four more time steps;
+- ``short``: the goal at 60 % of the way (pure translations only: a partial pivot or roll
+  is not on the motion's arc).
+
+Each variant is written as a task file and read back with `load_task`, so it passes the
+same validation as the originals (start and goal resting, robot contacts on the surface).
+
+Usage: ``python tools/task_variants.py [--tasks a,b,...] [--variants heavy,mu06,...]
+[--keep DIR]``. Prints one line per solve and a summary; exit code 1 if any fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from stocs_pin.stocs import solve_task, stocs_options_for  # noqa: E402
+from stocs_pin.tasks import builtin_tasks, load_task  # noqa: E402
+
+SHORT_FRACTION = 0.6
+
+
+def _heavy(data):
+    data["object"]["mass"] = 3.0 * data["object"]["mass"]
+    return data
+
+
+def _light(data):
+    data["object"]["mass"] = 0.3 * data["object"]["mass"]
+    return data
+
+
+def _mu06(data):
+    data["settings"]["friction"] = 0.6 * data["settings"]["friction"]
+    return data
+
+
+def _steps(data):
+    data["settings"]["n_steps"] = data["settings"]["n_steps"] + 4
+    return data
+
+
+def _short(data):
+    start, goal = data["start"], data["goal"]
+    if "quaternion_xyzw" not in start or "quaternion_xyzw" not in goal:
+        return None
+    q_start = pin.Quaternion(np.array(start["quaternion_xyzw"], float)).normalized()
+    q_goal = pin.Quaternion(np.array(goal["quaternion_xyzw"], float)).normalized()
+    if q_start.angularDistance(q_goal) > 1e-6:
+        return None
+    p_start, p_goal = np.array(start["position"], float), np.array(goal["position"], float)
+    goal["position"] = (p_start + SHORT_FRACTION * (p_goal - p_start)).tolist()
+    return data
+
+
+VARIANTS = {"heavy": _heavy, "light": _light, "mu06": _mu06, "steps": _steps, "short": _short}
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} as TOML")
+
+
+def _write_table(lines: list[str], name: str, table: dict, array: bool = False) -> None:
+    scalars = {k: v for k, v in table.items() if not isinstance(v, dict)
+               and not (isinstance(v, list) and v and all(isinstance(x, dict) for x in v))}
+    lines.append(f"[[{name}]]" if array else f"[{name}]")
+    lines.extend(f"{k} = {_toml_value(v)}" for k, v in scalars.items())
+    lines.append("")
+    for k, v in table.items():
+        if isinstance(v, dict):
+            _write_table(lines, f"{name}.{k}", v)
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            for item in v:
+                _write_table(lines, f"{name}.{k}", item, array=True)
+
+
+def to_toml(data: dict) -> str:
+    """A TOML text of ``data`` (the subset the task files use: tables, arrays of tables,
+    numbers, strings, booleans and arrays of them)."""
+    lines: list[str] = []
+    for k, v in data.items():
+        if not isinstance(v, (dict, list)) or (isinstance(v, list) and not all(isinstance(x, dict) for x in v)):
+            lines.append(f"{k} = {_toml_value(v)}")
+    lines.append("")
+    for k, v in data.items():
+        if isinstance(v, dict):
+            _write_table(lines, k, v)
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            for item in v:
+                _write_table(lines, k, item, array=True)
+    return "\n".join(lines)
+
+
+def _absolute_paths(data: dict, base: Path) -> dict:
+    """File paths of the task made absolute, so that the variant can live elsewhere."""
+    def fix(table):
+        for key in ("mesh", "points"):
+            if isinstance(table.get(key), str):
+                table[key] = str((base / table[key]).resolve())
+    fix(data.get("object", {}))
+    for part in data.get("environment", []):
+        fix(part)
+    return data
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--tasks", help="comma-separated built-in task names (default: all)")
+    parser.add_argument("--variants", default=",".join(VARIANTS),
+                        help=f"comma-separated variants (default: {','.join(VARIANTS)})")
+    parser.add_argument("--keep", type=Path, help="write the variant task files here (default: a temporary folder)")
+    args = parser.parse_args(argv)
+    files = builtin_tasks()
+    names = args.tasks.split(",") if args.tasks else sorted(files)
+    kinds = args.variants.split(",")
+    for name in names:
+        if name not in files:
+            parser.error(f"unknown built-in task {name!r}")
+    for kind in kinds:
+        if kind not in VARIANTS:
+            parser.error(f"unknown variant {kind!r} (choose from {', '.join(VARIANTS)})")
+    folder = args.keep or Path(tempfile.mkdtemp(prefix="stocs_pin_variants_"))
+    folder.mkdir(parents=True, exist_ok=True)
+    solved = failed = skipped = 0
+    for name in names:
+        for kind in kinds:
+            with open(files[name], "rb") as stream:
+                data = _absolute_paths(tomllib.load(stream), files[name].parent)
+            data = VARIANTS[kind](data)
+            if data is None:
+                skipped += 1
+                continue
+            data["name"] = f"{name}__{kind}"
+            path = folder / f"{name}__{kind}.toml"
+            path.write_text(to_toml(data))
+            task = load_task(path)
+            t0 = time.perf_counter()
+            result = solve_task(task, stocs_options_for(task))
+            seconds = time.perf_counter() - t0
+            qps = sum(i.sqp_iterations for i in result.iterations)
+            gap = (result.verification or {}).get("widest_loaded_gap", float("nan"))
+            solved += result.success
+            failed += not result.success
+            print(f"{name:18s} {kind:6s} {'ok' if result.success else 'FAILED':6s} {result.status:13s} "
+                  f"outer {result.outer_iterations:2d}  QPs {qps:3d}  {seconds:6.2f} s  gap {gap:.1e} m"
+                  + ("" if result.success else f"  | {result.message}"), flush=True)
+    print(f"{solved} of {solved + failed} variants succeed ({skipped} not applicable); files in {folder}")
+    return 0 if failed == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
