@@ -29,7 +29,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.spatial import cKDTree
 
-from .geometry.sdf import SignedDistanceField
+from .geometry.sdf import SignedDistanceField, exact_minima
 
 
 # Plain CITO (the ALL oracle) on more points than this per step is refused: the MPCC
@@ -132,9 +132,24 @@ class ClosestPoints:
             dist[s : s + chunk] = phi[np.arange(len(x)), index[s : s + chunk]]
         return dist, index
 
-    def deepest_penetration(self, rotations: np.ndarray, positions: np.ndarray) -> float:
-        """``max(0, -min phi)`` over the whole cloud and all poses, m."""
+    def deepest_penetration(self, rotations: np.ndarray, positions: np.ndarray, exact: bool = False) -> float:
+        """``max(0, -min phi)`` over the whole cloud and all poses, m; with ``exact``, at
+        each pose the broad phase puts into the environment, the exact distances of its
+        deepest points decide (:func:`~stocs_pin.geometry.sdf.exact_deepest`)."""
         dist, _ = self(rotations, positions)
+        if exact and (dist < 0.0).any():
+            dist = np.array(dist, dtype=np.float64)  # the query's own array stays as it is
+            inside = np.flatnonzero(dist < 0.0)
+            if self._query is not None:  # the pruned walk finds the points below zero
+                hits = self._query.points_below((rotations[inside], positions[inside]), 0.0)
+                world, phi, group = hits.point_world, hits.phi, hits.pose_index
+            else:
+                world = np.einsum("bij,nj->bni", rotations[inside], self.cloud) + positions[inside][:, None, :]
+                phi = self.environment.distance(world.reshape(-1, 3))
+                group = np.repeat(np.arange(len(inside)), len(self.cloud))
+                below = phi < 0.0
+                world, phi, group = world.reshape(-1, 3)[below], phi[below], group[below]
+            dist[inside] = exact_minima(self.environment, world, phi, group, len(inside))[0]
         return float(max(0.0, -dist.min()))
 
 

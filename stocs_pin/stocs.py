@@ -4,7 +4,8 @@ Outer iteration k: the oracle grows the index sets ``Y^k_t`` (new points start w
 force, existing variables keep their values), the inner MPCC ``P(Y^k)`` is solved by our
 SQP from the previous iterate with a QP budget that grows with k, and the loop stops when
 the SQP has converged *and* the deepest penetration of the **whole** point cloud over the
-trajectory is within tolerance. The paper's line search between the old and the new
+trajectory is within tolerance (the grid as broad phase, the exact distances of each
+pose's deepest points deciding: :func:`~stocs_pin.geometry.sdf.exact_deepest`). The paper's line search between the old and the new
 iterate (Alg. 1, line 13) is the SQP's own backtracking on the l1 merit of ``P(Y^k)``,
 which starts from the transferred old iterate and accepts only merit decreases.
 
@@ -215,7 +216,8 @@ class OuterIterationLog:
     sqp_iterations: int
     sqp_status: str
     penetration: float
-    """Deepest penetration of the whole cloud over the trajectory, m."""
+    """Deepest penetration of the whole cloud over the trajectory, m (exact where the grid
+    says a point penetrates: :meth:`~stocs_pin.oracle.ClosestPoints.deepest_penetration`)."""
     complementarity: float
     balance: float
     time: float
@@ -535,7 +537,7 @@ def solve(
             status, message = sqp_res.status, f"inner solve failed: {sqp_res.message}"
             break
         it, ws = sqp_res.iterate, sqp_res.workspace
-        penetration = closest.deepest_penetration(it.rotations, it.positions)
+        penetration = closest.deepest_penetration(it.rotations, it.positions, exact=True)
         r = sqp_res.residuals
         logs.append(OuterIterationLog(
             k, float(np.mean([len(i) for i in index_sets])), sqp_res.iterations, sqp_res.status.value,
@@ -940,7 +942,7 @@ def _result(problem, mpcc: InnerMPCC, ws, it: Iterate, contact_sets, n_parts: in
         robot_points=robot_points, robot_forces=robot_forces,
         contact_indices=[i.copy() for i in index_sets], contact_points=per_step_pts, contact_forces=per_step_f,
         index_history=history, iterations=logs,
-        penetration=closest.deepest_penetration(it.rotations, it.positions),
+        penetration=closest.deepest_penetration(it.rotations, it.positions, exact=True),
         complementarity=res.complementarity, balance_force=res.balance_force, balance_torque=res.balance_torque,
         time=elapsed,
     )

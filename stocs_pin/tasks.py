@@ -117,7 +117,7 @@ from .geometry.mass import mass_properties
 from .geometry.mesh import MeshError, TriangleMesh, load_mesh
 from .geometry.parts import PartsMode, PartsOptions, mesh_environment
 from .geometry.pointcloud import load_point_cloud, sample_surface, sharp_edge_points
-from .geometry.sdf import Box, Capsule, HalfSpace, SignedDistanceField, Sphere, Union
+from .geometry.sdf import Box, Capsule, HalfSpace, SignedDistanceField, Sphere, Union, exact_deepest
 from .oracle import OracleOptions
 from .problem import GRAVITY, Bounds, RigidObject, RobotContact, TrajectoryProblem
 from .validation import QUATERNION_TOLERANCE, array_shape, describe, did_you_mean, is_number, unit_quaternion
@@ -786,13 +786,12 @@ def _check_pose(label, name, placement, bounds, environment, points, tolerance):
             f"{bounds.position.tolist()}"
         )
     world = points @ placement.rotation.T + p
-    phi = environment.distance(world)
-    worst = int(np.argmin(phi))
+    phi, worst = exact_deepest(environment, world)  # the grid's concave edges are not judged
     allowed = max(tolerance, MIN_PENETRATION_TOLERANCE)
-    if phi[worst] < -allowed:
+    if not phi >= -allowed:
         raise TaskError(
-            f"{label}: [{name}] pose penetrates the environment by {-phi[worst] * 1e3:.3f} mm "
-            f"(min phi {phi[worst]:.6g} m at object point {points[worst].round(6).tolist()}; "
+            f"{label}: [{name}] pose penetrates the environment by {-phi * 1e3:.3f} mm "
+            f"(min phi {phi:.6g} m at object point {points[worst].round(6).tolist()}; "
             f"allowed {allowed * 1e3:.3g} mm = {name}_tolerance)"
         )
 

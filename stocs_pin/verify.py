@@ -12,7 +12,8 @@ result's twists, which are only compared with them.
 Checks (units in brackets; each has a tolerance in :class:`Tolerances`)
 
 =======================  ===================================================================
-``penetration``          deepest penetration of the whole cloud at any step [m]
+``penetration``          deepest penetration of the whole cloud at any step (the grid as
+                         broad phase, exact distances of a step's deepest points) [m]
 ``balance_force/torque`` quasi-dynamic Newton-Euler residual about the centre of mass
                          ``sum f + m g - m v/dt``, ``sum (p - c) x f - R I R^T w/dt`` [N, N m]
 ``friction_cone``        ``|f_t| - mu f_n`` of the environment forces (about the SDF normal
@@ -64,7 +65,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 import pinocchio as pin
 
-from .geometry.sdf import exact_by_part
+from .geometry.sdf import exact_by_part, exact_deepest
 from .problem import TrajectoryProblem
 
 __all__ = [
@@ -661,12 +662,17 @@ def check(problem: TrajectoryProblem, result, cloud: np.ndarray, options=None, *
     m, mu, k = body.mass, problem.friction, problem.friction_edges
     where: dict[str, str] = {}
 
-    # Whole-cloud penetration, brute force in chunks of points (no loop over single points).
+    # Whole-cloud penetration, brute force in chunks of points (no loop over single points);
+    # at a step the grid puts into the environment, its deepest points' exact distances
+    # decide (exact_deepest: the grid underestimates near concave edges).
     deepest = np.full(T, np.inf)
     for s in range(0, len(cloud), chunk):
         pts = np.einsum("tij,nj->tni", R, cloud[s : s + chunk]) + x[:, None, :]
         phi = env.distance(pts.reshape(-1, 3)).reshape(T, -1)
-        deepest = np.minimum(deepest, phi.min(axis=1))  # np.minimum propagates NaN
+        lowest = phi.min(axis=1)
+        for t in np.flatnonzero(lowest < 0.0):  # a loop over steps
+            lowest[t] = exact_deepest(env, pts[t], phi[t])[0]
+        deepest = np.minimum(deepest, lowest)  # np.minimum propagates NaN
     depth = np.maximum(0.0, -deepest)
     depth[np.isnan(deepest)] = np.nan
     where["penetration"] = f"step {_argworst(depth)}"

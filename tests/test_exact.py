@@ -62,6 +62,43 @@ def test_exact_where_the_grid_underestimates_a_concave_edge(wall):
     np.testing.assert_allclose(grad[on_floor], [[0, 0, 1]] * on_floor.sum(), atol=1e-9)
 
 
+def test_exact_deepest_judges_what_the_grid_puts_inside_with_exact_distances():
+    """The cube of box_corner at its goal, both side faces on the walls, over an 8 mm grid:
+    the grid puts its corner points 2.6 mm into the environment, the exact distances 0;
+    moved 2 mm into the y-wall it penetrates 2 mm either way; NaN propagates."""
+    from stocs_pin.geometry.sdf import exact_deepest
+
+    mesh = shapes.corner(0.7, 0.6)
+    grid = GridSDF.from_mesh(mesh, 0.008, use_cache=False).attach_mesh(mesh.vertices, mesh.faces)
+    g = np.linspace(-0.025, 0.025, 11)
+    cube = np.array(np.meshgrid(g, g, g, indexing="ij")).reshape(3, -1).T
+    cube = cube[np.abs(cube).max(axis=1) >= 0.025 - 1e-12]  # its surface
+    at_goal = cube + [0.675, 0.575, 0.025]
+    assert grid.distance(at_goal).min() < -1e-3  # what the loop stalled on
+    phi, i = exact_deepest(grid, at_goal)
+    assert abs(phi) < 1e-12 and grid.distance(at_goal)[i] < 0
+    into_wall = at_goal + [0.0, 0.002, 0.0]
+    phi, i = exact_deepest(grid, into_wall)
+    assert phi == pytest.approx(-0.002, abs=1e-9) and into_wall[i, 1] == pytest.approx(0.602)
+    assert exact_deepest(grid, at_goal + [-0.01, -0.01, 0.01])[0] > 0  # clear: the grid's own minimum
+    with_nan = at_goal.copy()
+    with_nan[3] = np.nan
+    with np.errstate(invalid="ignore"):  # the grid's cell index of a NaN point
+        assert np.isnan(exact_deepest(grid, with_nan)[0])
+    # The loop's whole-cloud test over a batch of poses: the pruned walk and brute force
+    # give the per-pose exact minima of exact_deepest.
+    from stocs_pin.oracle import ClosestPoints
+
+    closest = ClosestPoints(cube, grid)
+    shifts = np.array([[0.675, 0.575, 0.025], [0.675, 0.577, 0.025], [0.5, 0.3, 0.025], [0.6, 0.3, 0.1]])
+    R = np.repeat(np.eye(3)[None], len(shifts), axis=0)
+    assert closest.deepest_penetration(R, shifts) > 2e-3  # the grid alone
+    assert closest.deepest_penetration(R, shifts, exact=True) == pytest.approx(0.002, abs=1e-9)
+    assert closest.deepest_penetration(R[[0, 2, 3]], shifts[[0, 2, 3]], exact=True) < 1e-12
+    closest._query = None  # the brute-force path
+    assert closest.deepest_penetration(R, shifts, exact=True) == pytest.approx(0.002, abs=1e-9)
+
+
 def test_sign_inside_near_edges_and_on_the_surface(wall):
     _, grid = wall
     rng = np.random.default_rng(2)

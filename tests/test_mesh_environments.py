@@ -228,6 +228,33 @@ def test_with_less_friction_the_ledge_push_slides_with_saturated_friction():
     assert phys.dissipation <= phys.tolerances.dissipation
 
 
+def test_on_a_coarse_grid_the_corner_push_loads_and_converges(load_tool, tmp_path):
+    """box_corner with its environment baked onto an 8 mm grid (tools/task_variants.py,
+    ``grid8``). The grid puts the cube's edge in the corner 1.3 mm (start) and 2.6 mm
+    (goal) into the walls, where the exact distance is 0: the task was rejected, and past
+    that the loop stalled on a whole-cloud penetration of 2.5 mm that no point could
+    mend. Whole-cloud penetration is now judged on exact distances where the grid says a
+    point is inside (sdf.exact_deepest), in the reader, the loop and verify."""
+    import tomllib
+
+    from stocs_pin.tasks import builtin_tasks, load_task
+
+    tool = load_tool("task_variants")
+    source = builtin_tasks()["box_corner"]
+    with open(source, "rb") as stream:
+        data = tool.VARIANTS["grid8"](tool._absolute_paths(tomllib.load(stream), source.parent))
+    path = tmp_path / "box_corner_grid8.toml"
+    path.write_text(tool.to_toml(data))
+    task = load_task(path)
+    assert task.problem.environment.resolution == 0.008
+    options = stocs_options_for(task)
+    result = solve_task(task, options)
+    assert result.success, result.message
+    assert result.verification["mesh_penetration"] <= options.penetration_tolerance
+    phys = check(task.problem, result, task.points, options)
+    assert phys.passes(), phys.failures()
+
+
 @pytest.mark.parametrize("solved", ["box_bowl"], indirect=True)
 def test_box_bowl_tilts_with_the_dish_and_rests_on_its_rim(solved):
     """The cube's tilt follows the dish's slope under it (z = 0.4 r^2: slope 0.8 (x - 0.5)),

@@ -9,7 +9,10 @@ everywhere. The variants:
 - ``mu06``: the environment friction x0.6;
 - ``steps``: four more time steps;
 - ``short``: the goal at 60 % of the way (pure translations only: a partial pivot or roll
-  is not on the motion's arc).
+  is not on the motion's arc);
+- ``dense``: the object's cloud sampled at 0.7x its resolution (about twice the points);
+- ``grid8``: mesh environments baked onto 8 mm grids instead of their own (5 mm): the
+  broad phase changes, the index points' distances stay exact.
 
 Each variant is written as a task file and read back with `load_task`, so it passes the
 same validation as the originals (start and goal resting, robot contacts on the surface).
@@ -35,7 +38,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from stocs_pin.stocs import solve_task, stocs_options_for  # noqa: E402
-from stocs_pin.tasks import builtin_tasks, load_task  # noqa: E402
+from stocs_pin.tasks import TaskError, builtin_tasks, load_task  # noqa: E402
 
 SHORT_FRACTION = 0.6
 
@@ -73,7 +76,24 @@ def _short(data):
     return data
 
 
-VARIANTS = {"heavy": _heavy, "light": _light, "mu06": _mu06, "steps": _steps, "short": _short}
+def _dense(data):
+    if "resolution" not in data["object"]:
+        return None
+    data["object"]["resolution"] = 0.7 * data["object"]["resolution"]
+    return data
+
+
+def _grid8(data):
+    meshes = [part for part in data.get("environment", []) if part.get("type") == "mesh"]
+    if not meshes:
+        return None
+    for part in meshes:
+        part["resolution"] = 0.008
+    return data
+
+
+VARIANTS = {"heavy": _heavy, "light": _light, "mu06": _mu06, "steps": _steps, "short": _short,
+            "dense": _dense, "grid8": _grid8}
 
 
 def _toml_value(value) -> str:
@@ -165,7 +185,12 @@ def main(argv=None) -> int:
             data["name"] = f"{name}__{kind}"
             path = folder / f"{name}__{kind}.toml"
             path.write_text(to_toml(data))
-            task = load_task(path)
+            try:
+                task = load_task(path)
+            except TaskError as exc:  # a variant the reader rejects counts as a failure
+                failed += 1
+                print(f"{name:18s} {kind:6s} REJECTED  {exc}", flush=True)
+                continue
             t0 = time.perf_counter()
             result = solve_task(task, stocs_options_for(task))
             seconds = time.perf_counter() - t0

@@ -37,6 +37,8 @@ __all__ = [
     "Union",
     "as_points",
     "exact_by_part",
+    "exact_deepest",
+    "exact_minima",
 ]
 
 
@@ -51,6 +53,56 @@ def exact_by_part(parts, points: np.ndarray, part_of: np.ndarray,
         if len(rows):
             phi[rows], grad[rows] = part.evaluate_exact(points[rows], face_normals)
     return phi, grad
+
+
+#: Points per pose whose exact distance :func:`exact_deepest` takes: the ones the broad
+#: phase puts deepest. A flat face on a mesh has hundreds within the grid's error of the
+#: deepest, but the grid errs the same way over one face: what it misjudges are edges.
+EXACT_DEEPEST_COUNT = 64
+
+
+def exact_deepest(environment, world: np.ndarray, phi: np.ndarray | None = None,
+                  count: int = EXACT_DEEPEST_COUNT) -> tuple[float, int]:
+    """``(phi_min, index)``: the smallest signed distance of the points ``world`` (n, 3),
+    m, and the index of its point, exact where the broad phase says they penetrate: the
+    exact distances (``evaluate_exact``) of the ``count`` points that
+    ``environment.distance`` (or the given ``phi``) puts deepest among those below zero;
+    the broad phase's minimum if none is (NaN if any distance is NaN). Why: the trilinear
+    grid underestimates the distance near concave edges by up to a quarter cell (an 8 mm
+    grid: a cube resting in a corner "penetrated" 2.5 mm, and the loop stalled on it)."""
+    world = as_points(world, "world")
+    phi = environment.distance(world) if phi is None else np.asarray(phi, dtype=np.float64)
+    if not len(phi):
+        return np.inf, -1
+    if np.isnan(phi).any():
+        return np.nan, int(np.flatnonzero(np.isnan(phi))[0])
+    below = np.flatnonzero(phi < 0.0)
+    if not len(below):
+        i = int(np.argmin(phi))
+        return float(phi[i]), i
+    value, index = exact_minima(environment, world[below], phi[below], np.zeros(len(below), np.int64), 1, count)
+    return float(value[0]), int(below[index[0]])
+
+
+def exact_minima(environment, world: np.ndarray, phi: np.ndarray, group: np.ndarray, n_groups: int,
+                 count: int = EXACT_DEEPEST_COUNT) -> tuple[np.ndarray, np.ndarray]:
+    """Per group ``g < n_groups`` (a pose): the smallest exact distance among the ``count``
+    points of ``g`` with the smallest broad-phase ``phi``, and that point's row in
+    ``world`` (K, 3): ``(values (G,), rows (G,))``, ``(inf, -1)`` for an empty group.
+    One batched ``evaluate_exact`` call; no loop over groups."""
+    group = np.asarray(group, dtype=np.int64)
+    order = np.lexsort((phi, group))  # by group, then deepest first
+    g = group[order]
+    starts = np.searchsorted(g, np.arange(n_groups))
+    rank = np.arange(len(order)) - starts[g]
+    keep = order[rank < count]
+    exact = environment.evaluate_exact(world[keep])[0]
+    values = np.full(n_groups, np.inf)
+    np.minimum.at(values, group[keep], exact)
+    rows = np.full(n_groups, -1, dtype=np.int64)
+    hit = exact == values[group[keep]]
+    rows[group[keep][hit]] = keep[hit]  # any one of equal minima
+    return values, rows
 
 
 def as_points(points: np.ndarray, name: str = "points") -> np.ndarray:
