@@ -5,9 +5,10 @@ force, existing variables keep their values), the inner MPCC ``P(Y^k)`` is solve
 SQP from the previous iterate with a QP budget that grows with k, and the loop stops when
 the SQP has converged *and* the deepest penetration of the **whole** point cloud over the
 trajectory is within tolerance (the grid as broad phase, the exact distances of each
-pose's deepest points deciding: :func:`~stocs_pin.geometry.sdf.exact_deepest`). The paper's line search between the old and the new
-iterate (Alg. 1, line 13) is the SQP's own backtracking on the l1 merit of ``P(Y^k)``,
-which starts from the transferred old iterate and accepts only merit decreases.
+pose's deepest points deciding: :func:`~stocs_pin.geometry.sdf.exact_deepest`). The
+paper's line search between the old and the new iterate (Alg. 1, line 13) is the SQP's
+own backtracking on the l1 merit of ``P(Y^k)``, which starts from the transferred old
+iterate and accepts only merit decreases.
 
 Two additions to the paper's loop (both can be switched off in :class:`StocsOptions`):
 
