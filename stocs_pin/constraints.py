@@ -158,10 +158,11 @@ class Quantities:
 
     def exact_distances(self):
         """``(phi, grad)`` of the index points (exact where the environment knows how).
-        In the face-normal pass (``ws.face_normals``) the gradient within the blend band of
-        a mesh is the nearest face's normal, as the frames are: on a face it is the
-        distance's own gradient, where the smoothed normal near a rounded edge is not
-        (box_ledge: 0.68 rad off, and the pass crept at 0.8 per QP)."""
+        In the face-normal pass (``ws.face_normals``) the gradient of a touching point (within
+        ``exact.FACE_BLEND`` outside a mesh) is the nearest face's normal, as its frame is,
+        and farther out the distance's own gradient: on a face both are, where the smoothed
+        normal near a rounded edge is not (box_ledge: 0.68 rad off, and the pass crept at 0.8
+        per QP)."""
         if self._phi is None:
             self._phi = self.model.contact_distances(self.model.world_points(self.it), self.ws.face_normals)
         return self._phi

@@ -279,8 +279,9 @@ class MPCCWorkspace:
             ``frame_derivatives``).
         fixed_zero: boolean mask over the variables pinned at 0 while polishing, or None.
         eq_scale, in_scale: the row scales of the last assembly.
-        face_normals: refresh the frames about the nearest mesh face's normal instead of
-            the smoothed contact normal (the solver's final pass,
+        face_normals: refresh the frames about the nearest mesh face's normal (beyond
+            ``exact.FACE_BLEND`` outside, the distance's gradient) instead of the smoothed
+            contact normal (the solver's final pass,
             :attr:`~stocs_pin.sqp.ScholtesOptions.face_normal_pass`).
     """
 

@@ -147,10 +147,12 @@ class ClosestPoints:
                 world = np.einsum("bij,nj->bni", rotations[inside], self.cloud) + positions[inside][:, None, :]
                 phi = self.environment.distance(world.reshape(-1, 3))
                 group = np.repeat(np.arange(len(inside)), len(self.cloud))
-                below = phi < 0.0
+                below = phi <= 0.0  # as points_below
                 world, phi, group = world.reshape(-1, 3)[below], phi[below], group[below]
-            dist[inside] = exact_minima(self.environment, world, phi, group, len(inside))[0]
-        return float(max(0.0, -dist.min()))
+            exact = exact_minima(self.environment, world, phi, group, len(inside))[0]
+            # A pose the walk found no point below zero for keeps the grid's value.
+            dist[inside] = np.where(np.isinf(exact), dist[inside], exact)
+        return float(np.maximum(0.0, -dist.min()))  # NaN stays NaN
 
 
 def _disturbed_poses(rotations, positions, magnitudes):

@@ -133,7 +133,8 @@ class ScholtesOptions:
             intermediate stage both reach true contact (README). Default True.
         face_normal_pass: once the final stage has converged (or polishing has), take up to
             :data:`FACE_PASS_QPS` more QPs at eps_min with every friction frame about the
-            normal of the contact's nearest mesh face (``MPCCWorkspace.face_normals``)
+            normal of the contact's nearest mesh face (``MPCCWorkspace.face_normals``;
+            beyond ``exact.FACE_BLEND`` outside the surface, the distance's own gradient)
             instead of the contact normal that the homotopy needs to converge (interpolated
             across smooth edges, rounded at convex creases): the plan's forces then lie in
             the cones of the mesh as it is, which is what ``verify`` checks. If the pass does

@@ -91,7 +91,8 @@ into it (:func:`_check_robot_contacts`: within ``ROBOT_CONTACT_TOLERANCE`` = 1 m
 mesh, normals into the object; for a point cloud, within two cloud spacings and not
 tangent), existing files, start and goal positions inside
 ``[bounds] position``, and start and goal poses that do not penetrate the environment: the
-environment's signed distance on the object's point cloud at the pose must be at least
+environment's signed distance on the object's point cloud at the pose (the grid as broad
+phase, exact distances where it says a point is inside: ``sdf.exact_deepest``) must be at least
 ``-max(tolerance, 1e-6)`` m, with ``tolerance`` the pose's ``start_tolerance`` /
 ``goal_tolerance`` (the solver may move the pose by that much).
 

@@ -81,6 +81,15 @@ def test_exact_deepest_judges_what_the_grid_puts_inside_with_exact_distances():
     phi, i = exact_deepest(grid, into_wall)
     assert phi == pytest.approx(-0.002, abs=1e-9) and into_wall[i, 1] == pytest.approx(0.602)
     assert exact_deepest(grid, at_goal + [-0.01, -0.01, 0.01])[0] > 0  # clear: the grid's own minimum
+    # A point truly 1.5 mm into the floor, ranked below the 64 edge points the grid puts
+    # deeper (2.9 mm, exactly 0): the search goes on past them and finds it.
+    g21 = np.linspace(-0.025, 0.025, 21)
+    dense = np.array(np.meshgrid(g21, g21, g21, indexing="ij")).reshape(3, -1).T
+    dense = dense[np.abs(dense).max(axis=1) >= 0.025 - 1e-12] + [0.675, 0.575, 0.025]
+    with_floor_point = np.vstack([dense, [[0.3, 0.3, -0.0015]]])
+    grid_phi = grid.distance(with_floor_point)
+    assert (grid_phi < grid_phi[-1]).sum() > 64
+    assert exact_deepest(grid, with_floor_point) == (pytest.approx(-0.0015, abs=1e-12), len(dense))
     with_nan = at_goal.copy()
     with_nan[3] = np.nan
     with np.errstate(invalid="ignore"):  # the grid's cell index of a NaN point

@@ -73,6 +73,9 @@ def test_task_variants_round_trip_every_builtin_file_and_change_one_thing(load_t
         with open(path, "rb") as stream:
             data = tomllib.load(stream)
         assert tomllib.loads(tool.to_toml(data)) == data, name
+    odd = {"tags": [], "text": 'a\nb"c\\d \u00e9', "limit": float("inf"),
+           "table": {"values": [1.5, -2]}, "parts": [{"a": 1, "sub": {"b": 2}}, {"a": 2}]}
+    assert tomllib.loads(tool.to_toml(odd)) == odd
     with open(files["box_push"], "rb") as stream:
         original = tool._absolute_paths(tomllib.load(stream), files["box_push"].parent)
     for kind, key, factor in (("heavy", ("object", "mass"), 3.0), ("mu06", ("settings", "friction"), 0.6)):

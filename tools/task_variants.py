@@ -24,7 +24,7 @@ Usage: ``python tools/task_variants.py [--tasks a,b,...] [--variants heavy,mu06,
 from __future__ import annotations
 
 import argparse
-import math
+import json
 import sys
 import tempfile
 import time
@@ -54,6 +54,8 @@ def _light(data):
 
 
 def _mu06(data):
+    if "friction" not in data.get("settings", {}):
+        return None  # the reader's default friction: nothing written to scale
     data["settings"]["friction"] = 0.6 * data["settings"]["friction"]
     return data
 
@@ -66,7 +68,7 @@ def _steps(data):
 def _short(data):
     start, goal = data["start"], data["goal"]
     if "quaternion_xyzw" not in start or "quaternion_xyzw" not in goal:
-        return None
+        return None  # poses given otherwise (wxyz) are left out
     q_start = pin.Quaternion(np.array(start["quaternion_xyzw"], float)).normalized()
     q_goal = pin.Quaternion(np.array(goal["quaternion_xyzw"], float)).normalized()
     if q_start.angularDistance(q_goal) > 1e-6:
@@ -102,26 +104,27 @@ def _toml_value(value) -> str:
     if isinstance(value, int):
         return str(value)
     if isinstance(value, float):
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)
+        return repr(value)  # inf, -inf and nan are TOML too
     if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return json.dumps(value)  # a JSON string is a valid TOML basic string (escapes included)
     if isinstance(value, list):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     raise TypeError(f"cannot write {type(value).__name__} as TOML")
 
 
+def _is_table_array(value) -> bool:
+    return isinstance(value, list) and bool(value) and all(isinstance(x, dict) for x in value)
+
+
 def _write_table(lines: list[str], name: str, table: dict, array: bool = False) -> None:
-    scalars = {k: v for k, v in table.items() if not isinstance(v, dict)
-               and not (isinstance(v, list) and v and all(isinstance(x, dict) for x in v))}
+    scalars = {k: v for k, v in table.items() if not isinstance(v, dict) and not _is_table_array(v)}
     lines.append(f"[[{name}]]" if array else f"[{name}]")
     lines.extend(f"{k} = {_toml_value(v)}" for k, v in scalars.items())
     lines.append("")
     for k, v in table.items():
         if isinstance(v, dict):
             _write_table(lines, f"{name}.{k}", v)
-        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+        elif _is_table_array(v):
             for item in v:
                 _write_table(lines, f"{name}.{k}", item, array=True)
 
@@ -131,13 +134,13 @@ def to_toml(data: dict) -> str:
     numbers, strings, booleans and arrays of them)."""
     lines: list[str] = []
     for k, v in data.items():
-        if not isinstance(v, (dict, list)) or (isinstance(v, list) and not all(isinstance(x, dict) for x in v)):
+        if not isinstance(v, dict) and not _is_table_array(v):
             lines.append(f"{k} = {_toml_value(v)}")
     lines.append("")
     for k, v in data.items():
         if isinstance(v, dict):
             _write_table(lines, k, v)
-        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+        elif _is_table_array(v):
             for item in v:
                 _write_table(lines, k, item, array=True)
     return "\n".join(lines)
@@ -184,7 +187,7 @@ def main(argv=None) -> int:
                 continue
             data["name"] = f"{name}__{kind}"
             path = folder / f"{name}__{kind}.toml"
-            path.write_text(to_toml(data))
+            path.write_text(to_toml(data), encoding="utf-8")
             try:
                 task = load_task(path)
             except TaskError as exc:  # a variant the reader rejects counts as a failure

@@ -21,18 +21,20 @@ import time
 
 import numpy as np
 
+from stocs_pin.geometry.sdf import exact_deepest
 from stocs_pin.stocs import solve, stocs_options_for
 from stocs_pin.verify import check_task
 
 
 def cloud_penetration_per_step(task, result) -> np.ndarray:
     """Deepest penetration of the solver's cloud (the task's and the result's refined
-    points) at each planned pose, m."""
+    points) at each planned pose, m: the grid as broad phase, exact distances where it says
+    a point is inside (``exact_deepest``, as ``verify``)."""
     R = np.array([p.rotation for p in result.poses])
     x = np.array([p.translation for p in result.poses])
     world = np.einsum("tij,nj->tni", R, result.solver_cloud(task.points)) + x[:, None]
-    phi = task.problem.environment.distance(world.reshape(-1, 3)).reshape(len(x), -1)
-    return np.maximum(0.0, -phi.min(axis=1))
+    lowest = np.array([exact_deepest(task.problem.environment, w)[0] for w in world])  # per step
+    return np.maximum(0.0, -lowest)
 
 
 def run(name: str, task, options) -> bool:

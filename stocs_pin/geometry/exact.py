@@ -22,8 +22,9 @@ sign is used. The gradient is ``sign (p - q) / |p - q|`` (``q`` the nearest poin
 face normal on a face, interpolated across the smooth edges of tessellated curved
 surfaces and rounded at convex creases), so that the contact normal of a point touching
 an edge or a vertex does not swing with sub-micrometre moves. With ``face_normals`` (the
-solver's face-normal pass and the check) the band is :data:`FACE_BLEND` (10 um) and the
-normal it blends into is the nearest face's own. The value stays exact.
+solver's face-normal pass and the check) the band outside the surface is
+:data:`FACE_BLEND` (10 um) and the normal it blends into is the nearest face's own. The
+value stays exact.
 """
 
 from __future__ import annotations
@@ -35,16 +36,17 @@ __all__ = ["MeshDistance", "pseudo_normals", "smooth_corner_normals"]
 #: Barycentric coordinate below which the nearest point counts as on an edge / vertex.
 FEATURE_TOLERANCE = 1e-9
 
-#: Distance (m) below which the gradient with ``face_normals`` (the solver's face-normal
-#: pass and the check) blends from the exact ``sign (p - q) / |p - q|`` into the nearest
-#: face's normal: a fifth of the loaded-gap tolerance (0.05 mm), so that every point that
-#: may carry a load has its face's frame, and every other point the distance's own
-#: gradient. Why: beside a convex edge the nearest point lies on the edge and Coal names
-#: either face; with the 1 mm band a point 0.2 mm off a ledge's side face got a gradient
-#: 76 deg off the true one, its linearised distance row was wrong to first order, and the
-#: pass's line search could not converge (box_ledge with friction 0.6: the plan kept an
-#: unsaturated sliding force, 7e-3 W of dissipation). Held out: the built-in and paper
-#: tasks and the seeded solves (README, True contact).
+#: Distance (m) outside the surface below which the gradient with ``face_normals`` (the
+#: solver's face-normal pass and the check) blends from the exact ``sign (p - q) / |p - q|``
+#: into the nearest face's normal (inside, the band stays ``blend``): a fifth of the
+#: loaded-gap tolerance (0.05 mm). Touching points keep their face's frame; a point
+#: farther out gets the distance's own gradient, which is its contact normal (also for a
+#: load 10-50 um off an edge). Why: beside a convex edge the nearest point lies on the
+#: edge and Coal names either face; with the 1 mm band a point 0.2 mm off a ledge's side
+#: face got a gradient 76 deg off the true one, its linearised distance row was wrong to
+#: first order, and the pass's line search could not converge (box_ledge with friction
+#: 0.6: the plan kept an unsaturated sliding force, 7e-3 W of dissipation). Held out: the
+#: built-in and paper tasks and the seeded solves (README, True contact).
 FACE_BLEND = 1e-5
 
 #: Edges whose two faces meet at less than this angle (rad) are *smooth*: a tessellated
@@ -319,11 +321,14 @@ class MeshDistance:
         # normals never let the balance converge (sofa_pillow: stuck at 1e-7 for 20 QPs).
         # There the contact normal, which turns continuously across convex edges, takes
         # over, blended linearly in d; on a face away from edges both are the face normal.
-        # With ``face_normals`` the band is FACE_BLEND: only points that may carry a load
-        # keep a face's normal, the others get the gradient of the distance.
+        # With ``face_normals`` the band outside is FACE_BLEND: touching points keep a
+        # face's normal, the others get the gradient of the distance. Inside it stays
+        # ``blend``: at an open patch's boundary (MeshPatch, a wall's foot) the direction
+        # to the edge would tilt a point 5 um inside the wall by 45 deg.
         with np.errstate(invalid="ignore", divide="ignore"):
             direction = np.where((d > 0)[:, None], sign[:, None] * diff / d[:, None], contact)
-        w = np.clip(d / (FACE_BLEND if face_normals else self.blend), 0.0, 1.0)[:, None]
+        band = np.where(phi > 0.0, FACE_BLEND, self.blend) if face_normals else self.blend
+        w = np.clip(d / band, 0.0, 1.0)[:, None]
         grad = w * direction + (1.0 - w) * contact
         norm = np.linalg.norm(grad, axis=1, keepdims=True)
         grad = np.where(norm > 1e-12, grad / np.where(norm > 1e-12, norm, 1.0), contact)

@@ -55,21 +55,29 @@ def exact_by_part(parts, points: np.ndarray, part_of: np.ndarray,
     return phi, grad
 
 
-#: Points per pose whose exact distance :func:`exact_deepest` takes: the ones the broad
-#: phase puts deepest. A flat face on a mesh has hundreds within the grid's error of the
-#: deepest, but the grid errs the same way over one face: what it misjudges are edges.
+#: Points per pose whose exact distance :func:`exact_deepest` takes first: the ones the
+#: broad phase puts deepest. Then, doubling the batch, every further point that the
+#: broad phase puts more than :data:`EXACT_DEEPER_BY` below the smallest exact distance
+#: found so far: the grid makes points deepest exactly where it errs (concave edges), and
+#: those must not hide a deeper point behind them.
 EXACT_DEEPEST_COUNT = 64
+
+#: How much deeper (m) than the exact minimum so far the broad phase must put a point for
+#: it to be evaluated exactly too. On a flat face the grid is exact to round-off, so the
+#: thousands of touching points of a flat contact stop the search at once.
+EXACT_DEEPER_BY = 1e-6
 
 
 def exact_deepest(environment, world: np.ndarray, phi: np.ndarray | None = None,
                   count: int = EXACT_DEEPEST_COUNT) -> tuple[float, int]:
     """``(phi_min, index)``: the smallest signed distance of the points ``world`` (n, 3),
-    m, and the index of its point, exact where the broad phase says they penetrate: the
-    exact distances (``evaluate_exact``) of the ``count`` points that
-    ``environment.distance`` (or the given ``phi``) puts deepest among those below zero;
-    the broad phase's minimum if none is (NaN if any distance is NaN). Why: the trilinear
-    grid underestimates the distance near concave edges by up to a quarter cell (an 8 mm
-    grid: a cube resting in a corner "penetrated" 2.5 mm, and the loop stalled on it)."""
+    m, and the index of its point, exact where the broad phase says they penetrate
+    (:func:`exact_minima` over the points that ``environment.distance``, or the given
+    ``phi``, puts below zero); the broad phase's minimum if none is (NaN if any distance is
+    NaN). Why: the trilinear grid underestimates the distance near concave edges by up to
+    a quarter cell (an 8 mm grid: a cube resting in a corner "penetrated" 2.5 mm, and the
+    loop stalled on it). A point the grid puts outside is not looked at: where the grid
+    overestimates (convex edges), this is as blind as the grid."""
     world = as_points(world, "world")
     phi = environment.distance(world) if phi is None else np.asarray(phi, dtype=np.float64)
     if not len(phi):
@@ -81,27 +89,44 @@ def exact_deepest(environment, world: np.ndarray, phi: np.ndarray | None = None,
         i = int(np.argmin(phi))
         return float(phi[i]), i
     value, index = exact_minima(environment, world[below], phi[below], np.zeros(len(below), np.int64), 1, count)
+    if index[0] < 0:  # the exact distances were NaN
+        return np.nan, int(below[0])
     return float(value[0]), int(below[index[0]])
 
 
 def exact_minima(environment, world: np.ndarray, phi: np.ndarray, group: np.ndarray, n_groups: int,
                  count: int = EXACT_DEEPEST_COUNT) -> tuple[np.ndarray, np.ndarray]:
-    """Per group ``g < n_groups`` (a pose): the smallest exact distance among the ``count``
-    points of ``g`` with the smallest broad-phase ``phi``, and that point's row in
-    ``world`` (K, 3): ``(values (G,), rows (G,))``, ``(inf, -1)`` for an empty group.
-    One batched ``evaluate_exact`` call; no loop over groups."""
+    """Per group ``g < n_groups`` (a pose): the smallest exact distance of its points, and
+    that point's row in ``world`` (K, 3): ``(values (G,), rows (G,))``, ``(inf, -1)`` for
+    an empty group. Points are taken in the order of their broad-phase ``phi``, ``count``
+    first, then in doubling batches while the next one's ``phi`` lies more than
+    :data:`EXACT_DEEPER_BY` below the group's exact minimum so far. One batched
+    ``evaluate_exact`` call per batch; no loop over groups or points."""
     group = np.asarray(group, dtype=np.int64)
+    phi = np.asarray(phi, dtype=np.float64)
     order = np.lexsort((phi, group))  # by group, then deepest first
     g = group[order]
     starts = np.searchsorted(g, np.arange(n_groups))
+    sizes = np.diff(np.append(starts, len(order)))
     rank = np.arange(len(order)) - starts[g]
-    keep = order[rank < count]
-    exact = environment.evaluate_exact(world[keep])[0]
     values = np.full(n_groups, np.inf)
-    np.minimum.at(values, group[keep], exact)
     rows = np.full(n_groups, -1, dtype=np.int64)
-    hit = exact == values[group[keep]]
-    rows[group[keep][hit]] = keep[hit]  # any one of equal minima
+    open_group = sizes > 0
+    first, size = 0, int(count)
+    while open_group.any():  # a loop over batches: log2 of the points at most
+        take = (rank >= first) & (rank < first + size) & open_group[g]
+        keep = order[take]
+        exact = environment.evaluate_exact(world[keep])[0]
+        np.minimum.at(values, group[keep], exact)
+        hit = exact == values[group[keep]]
+        rows[group[keep][hit]] = keep[hit]  # any one of equal minima
+        first += size
+        size *= 2
+        # A group goes on while its next point is put clearly deeper than its minimum.
+        has_next = open_group & (first < sizes)
+        next_phi = np.full(n_groups, np.inf)
+        next_phi[has_next] = phi[order[starts[has_next] + first]]
+        open_group = has_next & (next_phi < values - EXACT_DEEPER_BY)
     return values, rows
 
 
