@@ -455,6 +455,10 @@ def solve(
     if not np.all(np.isfinite(cloud)):
         raise ValueError("cloud must be finite")
     t_start = time.perf_counter()
+
+    def time_left() -> bool:
+        return opts.time_limit is None or time.perf_counter() - t_start < opts.time_limit
+
     n_given = len(cloud)
     closest = ClosestPoints(cloud, problem.environment)
     if opts.touch_points and object_mesh is not None:
@@ -530,8 +534,7 @@ def solve(
         sqp_res = inner_solve(eps_start=sqp_res.eps if resumable else restart_eps)
         failed_outright = sqp_res.status is Status.INFEASIBLE or (
             sqp_res.status is Status.RELAXED and not sqp_res.out_of_budget)
-        time_left = opts.time_limit is None or time.perf_counter() - t_start < opts.time_limit
-        if resumable and grew and failed_outright and time_left:
+        if resumable and grew and failed_outright and time_left():
             ws.helper_axis = helper_axis  # start as the restart did before the first attempt
             sqp_res = _chained(sqp_res, inner_solve(eps_start=restart_eps))
         if sqp_res.status is Status.NUMERICAL_FAILURE:
@@ -559,8 +562,7 @@ def solve(
         if ended and penetration <= opts.penetration_tolerance:
             added = refine.deepest(it) if refine is not None else {}
             tighter = None
-            time_left = opts.time_limit is None or time.perf_counter() - t_start < opts.time_limit
-            if not added and restart_eps is None and k < opts.max_outer_iterations and time_left:
+            if not added and restart_eps is None and k < opts.max_outer_iterations and time_left():
                 def fails_check():
                     from .verify import check
 
