@@ -46,6 +46,7 @@ from .oracle import ClosestPoints, OracleOptions, select, support_points
 from .problem import TrajectoryProblem
 from .provenance import Provenance
 from .sqp import IterationLog, SQPOptions, SQPResult, SQPSolver, Status, Timings, residuals
+from .touch import MAX_TOUCH_POINTS, touch_vertices  # noqa: F401 (MAX_TOUCH_POINTS: re-exported)
 from .verify import LOADED_FORCE_FRACTION, LOADED_GAP_TOLERANCE
 
 log = logging.getLogger(__name__)
@@ -645,96 +646,6 @@ def _contacts(problem: TrajectoryProblem, cloud: np.ndarray, index_sets, contact
         _, first = np.unique(fresh, return_index=True)
         out.append(np.concatenate([old, fresh[np.sort(first)]]))
     return out
-
-
-#: Touch points kept per pose and environment part at most (:func:`touch_vertices`). Not
-#: tuned: a face's support polygon needs its corners (4 on a box), and 8 spread points of a
-#: polygonal rim surround its centre (tests/test_stocs.py, a standing cylinder's 49).
-MAX_TOUCH_POINTS = 8
-
-
-def _grid_error(environment) -> float:
-    """Bound on the grid's distance error, m: the trilinear grid errs by up to a quarter
-    cell at concave edges (README, Mesh environments); half a cell, and at least 1 mm."""
-    return max(1e-3, 0.5 * float(getattr(environment, "resolution", 0.0) or 0.0))
-
-
-def _near_minimum(environment, world: np.ndarray) -> np.ndarray:
-    """Indices of the points of ``world`` whose grid distance lies within the grid's error
-    of the smallest one: the broad phase before exact distances."""
-    coarse = environment.distance(world)
-    if not len(coarse) or not np.isfinite(coarse).any():
-        return np.zeros(0, dtype=np.int64)
-    return np.flatnonzero(coarse <= np.nanmin(coarse) + 2.0 * _grid_error(environment))
-
-
-def _comes_within(part, environment, world: np.ndarray, coarse: np.ndarray, order: np.ndarray,
-                  threshold: float) -> bool:
-    """Does some point of ``world`` lie within ``threshold`` (m, exact distance) of
-    ``part``? ``coarse`` are the points' grid distances to the whole environment and
-    ``order`` their argsort. Exact distances in chunks of 64 in that order, until one is
-    found or the grid puts the rest beyond its error: usually one chunk."""
-    limit = threshold + 2.0 * _grid_error(environment)
-    for first in range(0, len(order), 64):
-        chunk = order[first : first + 64]
-        if not coarse[chunk[0]] <= limit:
-            return False
-        if np.nanmin(part.evaluate_exact(world[chunk])[0]) <= threshold:
-            return True
-    return False
-
-
-def _farthest_spread(points: np.ndarray, first: int, count: int) -> np.ndarray:
-    """``count`` indices into ``points`` by a greedy farthest-point order from ``first``."""
-    chosen = [first]
-    spread = np.linalg.norm(points - points[first], axis=1)
-    while len(chosen) < min(count, len(points)) and spread.max() > 0:
-        chosen.append(int(np.argmax(spread)))
-        spread = np.minimum(spread, np.linalg.norm(points - points[chosen[-1]], axis=1))
-    return np.asarray(chosen, dtype=np.int64)
-
-
-def touch_vertices(problem: TrajectoryProblem, vertices: np.ndarray, cloud: np.ndarray,
-                   band: float) -> np.ndarray:
-    """Object-frame mesh vertices on which the object rests at the start and the goal,
-    where the ``cloud`` (object frame) does not reach them: ``(m, 3)``, possibly empty
-    (:attr:`StocsOptions.touch_points`).
-
-    At each of the two poses and for each environment part the object touches (its
-    closest vertex within ``band`` (m) of the closest vertex to the whole environment, or
-    of zero when that one penetrates): the vertices within ``band`` of the part's closest
-    vertex, if the cloud's closest point to that part lies more than ``band`` farther.
-    Distances are exact (``evaluate_exact``), the grid being the broad phase. Where more
-    than :data:`MAX_TOUCH_POINTS` touch a part, a greedy farthest-point order in its
-    tangent plane, from its closest vertex, picks them: balance needs the support polygon.
-    """
-    vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-    cloud = np.asarray(cloud, dtype=np.float64).reshape(-1, 3)
-    env, out = problem.environment, []
-    parts = env.contact_parts
-    for pose in (problem.start, problem.goal):
-        R, x = pose.rotation, pose.translation
-        world_v, world_c = vertices @ R.T + x, cloud @ R.T + x
-        near_v = _near_minimum(env, world_v)
-        if not len(near_v):
-            continue
-        # The environment's distance is the smallest of its parts'.
-        exact = [part.evaluate_exact(world_v[near_v]) for part in parts]
-        lowest_by_part = [float(np.nanmin(phi)) if np.isfinite(phi).any() else np.inf for phi, _ in exact]
-        touched = max(min(lowest_by_part), 0.0) + band
-        coarse_c = env.distance(world_c)  # the cloud's broad phase, shared by the parts
-        order_c = np.argsort(coarse_c)
-        for part, (phi, grad), lowest in zip(parts, exact, lowest_by_part):
-            if lowest > touched:
-                continue  # this part is not where the object rests
-            if _comes_within(part, env, world_c, coarse_c, order_c, lowest + band):
-                continue  # the cloud touches this part as closely
-            touching = np.flatnonzero(phi <= lowest + band)
-            first = int(np.argmin(phi[touching]))
-            normal = grad[touching[first]] / max(np.linalg.norm(grad[touching[first]]), 1e-12)
-            flat = world_v[near_v[touching]] - np.outer(world_v[near_v[touching]] @ normal, normal)
-            out.append(vertices[near_v[touching[_farthest_spread(flat, first, MAX_TOUCH_POINTS)]]])
-    return np.unique(np.vstack(out), axis=0) if out else np.zeros((0, 3))
 
 
 class _MeshRefinement:
