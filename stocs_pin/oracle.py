@@ -108,6 +108,9 @@ class ClosestPoints:
         self.cloud = np.ascontiguousarray(cloud, dtype=np.float64)
         self.environment = environment
         self._query = None
+        # The loop's convergence test and the result ask for the same iterate's penetration:
+        # the last answer is kept, keyed by the exact bytes of the poses.
+        self._last_penetration: tuple[bytes, float] | None = None
         try:  # the pruned hierarchy of the geometry layer
             from .geometry.query import ClosestPointQuery
 
@@ -136,6 +139,15 @@ class ClosestPoints:
         """``max(0, -min phi)`` over the whole cloud and all poses, m; with ``exact``, at
         each pose the broad phase puts into the environment, the exact distances of its
         deepest points decide (:func:`~stocs_pin.geometry.sdf.exact_deepest`)."""
+        key = bytes([exact]) + np.ascontiguousarray(rotations, np.float64).tobytes() \
+            + np.ascontiguousarray(positions, np.float64).tobytes()
+        if self._last_penetration is not None and self._last_penetration[0] == key:
+            return self._last_penetration[1]
+        value = self._deepest_penetration(rotations, positions, exact)
+        self._last_penetration = (key, value)
+        return value
+
+    def _deepest_penetration(self, rotations: np.ndarray, positions: np.ndarray, exact: bool) -> float:
         dist, _ = self(rotations, positions)
         if exact and (dist < 0.0).any():
             dist = np.array(dist, dtype=np.float64)  # the query's own array stays as it is

@@ -200,3 +200,20 @@ def test_support_points_pick_the_corner_that_cancels_the_tipping_torque():
     far = support_points(closest, R, x + [0, 0, 0.1], index_sets, net_force, net_torque, np.zeros(3), 0.5,
                          m * g, 2 * a, d_max=0.01, uniqueness=0.005)
     assert list(far[0]) == [corner]
+
+
+def test_deepest_penetration_answers_again_only_for_the_same_poses():
+    """The one-entry memo of deepest_penetration: the same poses give the same answer
+    without a new query, other poses (or the other mode) a fresh one, and going back is
+    right again."""
+    cloud = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, -0.02]])
+    closest = ClosestPoints(cloud, HalfSpace([0.0, 0.0, 1.0], 0.0))
+    R = np.tile(np.eye(3), (2, 1, 1))
+    high = np.array([[0.0, 0.0, 0.05], [0.0, 0.0, 0.03]])
+    low = np.array([[0.0, 0.0, 0.05], [0.0, 0.0, 0.01]])
+    assert closest.deepest_penetration(R, high) == 0.0
+    assert closest.deepest_penetration(R, low, exact=True) == pytest.approx(0.01)
+    assert closest.deepest_penetration(R, low) == pytest.approx(0.01)
+    low[1, 2] = 0.005  # the caller's array changed in place: a new answer
+    assert closest.deepest_penetration(R, low) == pytest.approx(0.015)
+    assert closest.deepest_penetration(R, high) == 0.0
