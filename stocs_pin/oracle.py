@@ -139,7 +139,7 @@ class ClosestPoints:
         """``max(0, -min phi)`` over the whole cloud and all poses, m; with ``exact``, at
         each pose the broad phase puts into the environment, the exact distances of its
         deepest points decide (:func:`~stocs_pin.geometry.sdf.exact_deepest`)."""
-        key = bytes([exact]) + np.ascontiguousarray(rotations, np.float64).tobytes() \
+        key = (b"\x01" if exact else b"\x00") + np.ascontiguousarray(rotations, np.float64).tobytes() \
             + np.ascontiguousarray(positions, np.float64).tobytes()
         if self._last_penetration is not None and self._last_penetration[0] == key:
             return self._last_penetration[1]

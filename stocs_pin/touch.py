@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .mpcc import pyramid_edges
+from .mpcc import pyramid_edges, tangent_basis
 from .problem import TrajectoryProblem
 
 __all__ = ["MAX_TOUCH_POINTS", "holds_statically", "support_offset", "touch_vertices"]
@@ -42,17 +42,29 @@ def _near_minimum(environment, world: np.ndarray) -> np.ndarray:
     return np.flatnonzero(coarse <= np.nanmin(coarse) + 2.0 * _grid_error(environment))
 
 
-def _touching(part, environment, world: np.ndarray, coarse: np.ndarray, threshold: float):
-    """``(indices, unit normals)`` of the points of ``world`` within ``threshold`` (m, exact
-    distance) of ``part``; ``coarse`` are the points' grid distances to the whole
-    environment (the broad phase: only points it puts within its error of the threshold are
-    evaluated exactly)."""
+def _touching(part, environment, world: np.ndarray, coarse: np.ndarray, threshold: float,
+              enough=None):
+    """``(indices, unit normals, complete)`` of the points of ``world`` within ``threshold``
+    (m, exact distance) of ``part``; ``coarse`` are the points' grid distances to the whole
+    environment (the broad phase: only points it puts within its error of the threshold
+    are evaluated exactly, in doubling chunks in the order of ``coarse``). With ``enough``
+    (a function of the points found so far), the evaluation stops once it returns True for
+    them, and ``complete`` says whether every candidate was evaluated."""
     candidates = np.flatnonzero(coarse <= threshold + 2.0 * _grid_error(environment))
-    if not len(candidates):
-        return candidates, np.zeros((0, 3))
-    phi, grad = part.evaluate_exact(world[candidates])
-    keep = phi <= threshold
-    return candidates[keep], _unit(grad[keep])
+    candidates = candidates[np.argsort(coarse[candidates], kind="stable")]
+    found, normals, start, chunk = [], [], 0, 256
+    while start < len(candidates):
+        batch = candidates[start : start + chunk]
+        phi, grad = part.evaluate_exact(world[batch])
+        keep = phi <= threshold
+        found.append(batch[keep])
+        normals.append(_unit(grad[keep]))
+        start, chunk = start + chunk, 2 * chunk
+        if enough is not None and start < len(candidates) and enough(np.concatenate(found)):
+            break
+    if not found:
+        return candidates, np.zeros((0, 3)), True
+    return np.concatenate(found), np.vstack(normals), start >= len(candidates)
 
 
 def _unit(vectors: np.ndarray) -> np.ndarray:
@@ -91,41 +103,50 @@ def support_offset(points: np.ndarray, normal: np.ndarray, com: np.ndarray) -> f
     """How far (m) the centre of mass lies outside the support polygon of the contact
     ``points`` (n, 3): the distance from ``com`` to their convex hull, both projected along
     the contact ``normal`` (unit) onto its plane; 0 when the points surround it."""
-    helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
-    first = np.cross(normal, helper)
-    first /= np.linalg.norm(first)
-    basis = np.stack([first, np.cross(normal, first)], axis=1)
+    t1, t2 = tangent_basis(np.asarray(normal, dtype=np.float64).reshape(1, 3))
+    basis = np.stack([t1[0], t2[0]], axis=1)
     return _hull_offset((np.asarray(points, dtype=np.float64).reshape(-1, 3) - com) @ basis)
 
 
 def holds_statically(problem: TrajectoryProblem, step: int, points: np.ndarray, normals: np.ndarray) -> bool:
     """Can environment forces at the world ``points`` (unit ``normals`` (n, 3) pointing out
-    of the environment), with the robot's contact, hold the object at rest at its pose of
-    ``step`` (0: the start, ``n_steps - 1``: the goal)? A linear program in the solver's own
-    force model: per contact a normal force and the edges of its friction pyramid
-    (``problem.friction_edges``, ``sum(edges) <= mu * normal``), every component within
-    ``problem.bounds.force`` (robot forces also within ``robot_force_limit[step]``), summing
-    with gravity to zero force and zero torque about the centre of mass."""
+    of the environment), with the robot's contact, balance the object at its pose of
+    ``step`` (0: the start, ``n_steps - 1``: the goal) in the solver's force model? A linear
+    program: per contact a normal force and the edges of its friction pyramid
+    (``problem.friction_edges``; the robot's built in the object frame as the solver's;
+    ``sum(edges) <= mu * normal``), the components within ``problem.bounds.force`` (robot
+    forces also within ``robot_force_limit[step]``), summing with gravity to zero force and
+    torque about the centre of mass. The start is at rest (the solver fixes its twist at
+    zero); at the goal of a quasi-dynamic problem the balance also has the solver's
+    ``- m v / dt`` and ``- I w / dt`` terms, the twist free within ``problem.bounds``.
+    Environment forces have the lower bound 0, not ``bounds.force``'s: the question is
+    whether some of the points can carry the object, and only those the oracle picks get
+    the bound in the solver."""
     from scipy.optimize import linprog
-    from scipy.sparse import coo_matrix
+    from scipy.sparse import coo_matrix, hstack
 
+    last = problem.n_steps - 1
+    if step not in (0, last):
+        raise ValueError(f"step must be 0 (the start) or {last} (the goal), got {step}")
     pose = problem.start if step == 0 else problem.goal
     R, x = pose.rotation, pose.translation
     com = R @ problem.body.com + x
     k = problem.friction_edges
     flo, fhi = problem.bounds.force
-    groups = [(np.asarray(points, dtype=np.float64).reshape(-1, 3), _unit(np.asarray(normals, float).reshape(-1, 3)),
-               problem.friction, fhi)]
+    n_env = _unit(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
+    groups = [(np.asarray(points, dtype=np.float64).reshape(-1, 3),
+               np.concatenate([n_env[:, None, :], pyramid_edges(n_env, k)], axis=1), problem.friction, 0.0, fhi)]
     if problem.robot is not None:
         robot_hi = fhi if problem.robot_force_limit is None else min(fhi, float(problem.robot_force_limit[step]))
-        groups.append((problem.robot.points @ R.T + x, problem.robot.normals @ R.T, problem.robot.friction, robot_hi))
-    directions, arms, cone_rows, cone_cols, cone_vals, upper = [], [], [], [], [], []
+        n_rob = problem.robot.normals
+        dirs = np.concatenate([n_rob[:, None, :], pyramid_edges(n_rob, k)], axis=1) @ R.T  # object frame, rotated
+        groups.append((problem.robot.points @ R.T + x, dirs, problem.robot.friction, flo, robot_hi))
+    directions, arms, cone_rows, cone_cols, cone_vals, lower, upper = [], [], [], [], [], [], []
     column = row = 0
-    for p, n, mu, hi in groups:
+    for p, d, mu, lo, hi in groups:
         if not len(p):
             continue
         # Per contact the columns [normal, edge_1..edge_k]: force = lam_n n + sum lam_e d_e.
-        d = np.concatenate([n[:, None, :], pyramid_edges(n, k)], axis=1)  # (m, k+1, 3)
         m = len(p)
         directions.append(d.reshape(-1, 3))
         arms.append(np.repeat(p - com, k + 1, axis=0))
@@ -133,18 +154,29 @@ def holds_statically(problem: TrajectoryProblem, step: int, points: np.ndarray, 
         cone_rows.append(np.repeat(row + np.arange(m), k + 1))
         cone_cols.append(cols.ravel())
         cone_vals.append(np.tile(np.concatenate([[-mu], np.ones(k)]), m))  # sum(edges) - mu lam_n <= 0
+        lower.append(np.full(m * (k + 1), lo))
         upper.append(np.full(m * (k + 1), hi))
         column, row = column + m * (k + 1), row + m
     if not column:
         return False
     d, arm = np.vstack(directions), np.vstack(arms)
     a_eq = np.vstack([d.T, np.cross(arm, d).T])  # (6, columns): force, then torque about the COM
+    bounds = [np.stack([np.concatenate(lower), np.concatenate(upper)], axis=1)]
+    if step == last and problem.quasi_dynamic:
+        # The goal's twist (v, w), free within the bounds: - m v / dt, - I_w w / dt.
+        inertia = R @ problem.body.inertia @ R.T
+        dynamics = np.zeros((6, 6))
+        dynamics[:3, :3] = -(problem.body.mass / problem.dt) * np.eye(3)
+        dynamics[3:, 3:] = -inertia / problem.dt
+        a_eq = np.hstack([a_eq, dynamics])
+        w_max = problem.bounds.angular_velocity
+        bounds.append(np.vstack([problem.bounds.velocity.T, np.tile([-w_max, w_max], (3, 1))]))
     b_eq = np.concatenate([-problem.body.mass * problem.gravity, np.zeros(3)])
     a_ub = coo_matrix((np.concatenate(cone_vals), (np.concatenate(cone_rows), np.concatenate(cone_cols))),
-                      shape=(row, column)).tocsr()
-    bounds = np.stack([np.full(column, flo), np.concatenate(upper)], axis=1)
-    result = linprog(np.zeros(column), A_ub=a_ub, b_ub=np.zeros(row), A_eq=a_eq, b_eq=b_eq, bounds=bounds,
-                     method="highs")
+                      shape=(row, column))
+    a_ub = hstack([a_ub, coo_matrix((row, a_eq.shape[1] - column))]).tocsr()
+    result = linprog(np.zeros(a_eq.shape[1]), A_ub=a_ub, b_ub=np.zeros(row), A_eq=a_eq, b_eq=b_eq,
+                     bounds=np.vstack(bounds), method="highs")
     return bool(result.status == 0)
 
 
@@ -170,12 +202,13 @@ def touch_vertices(problem: TrajectoryProblem, vertices: np.ndarray, cloud: np.n
     touching vertices join when
 
     - no cloud point touches it, or
-    - the cloud's touching points hold the centre of mass worse than the vertices do
-      (:func:`support_offset`, along the closest vertex's normal) **and** the cloud's
-      touching points on all parts, with the robot, cannot hold the object at rest
-      (:func:`holds_statically`). The second test keeps the cloud where the robot or
+    - the vertices surround the centre of mass (:func:`support_offset` 0, along the closest
+      vertex's normal) and the cloud's touching points do not, **and** the contacts at
+      the pose (the cloud's touching points, and the vertices of parts it does not touch),
+      with the robot, cannot balance the object (:func:`holds_statically`), **and** they
+      can with those vertices added. The balance tests keep the cloud where the robot or
       friction makes up for a support polygon a little off the centre (``sphere_roll``'s
-      goal, 0.8 mm off), so that no near-duplicate contact is added for nothing.
+      goal, 0.8 mm off), and add no vertex that does not help.
 
     Where more than :data:`MAX_TOUCH_POINTS` touch a part, a greedy farthest-point order in
     its tangent plane, from its closest vertex, picks them: balance needs the support
@@ -197,27 +230,49 @@ def touch_vertices(problem: TrajectoryProblem, vertices: np.ndarray, cloud: np.n
         lowest_by_part = [float(np.nanmin(phi)) if np.isfinite(phi).any() else np.inf for phi, _ in exact]
         touched = max(min(lowest_by_part), 0.0) + band
         coarse_c = env.distance(world_c)  # the cloud's broad phase, shared by the parts
+        # Vertex picks per part (indices into near_v, with their unit normals), and the
+        # contacts the LP is given: the cloud's touching points, or a part's vertices.
         missing, worse, held_points, held_normals = [], [], [], []
+        partial = []  # (slot in held_points, part, threshold) of evaluations that stopped early
         for part, (phi, grad), lowest in zip(parts, exact, lowest_by_part):
             if lowest > touched:
                 continue  # this part is not where the object rests
             touching = np.flatnonzero(phi <= lowest + band)
             first = int(np.argmin(phi[touching]))
             normal = _unit(grad[touching[[first]]])[0]
-            on_part, normals_c = _touching(part, env, world_c, coarse_c, lowest + band)
+            vertex_offset = support_offset(world_v[near_v[touching]], normal, com)
+
+            def as_good(found, normal=normal, vertex_offset=vertex_offset):
+                # Where the vertices do not surround the centre either, the object does not
+                # rest on this part alone (the robot holds it): one touching point will do.
+                return len(found) > 0 and (vertex_offset > 0.0 or
+                                           support_offset(world_c[found], normal, com) <= vertex_offset)
+
+            # The evaluation stops once the cloud's points found hold the centre as well.
+            on_part, normals_c, complete = _touching(part, env, world_c, coarse_c, lowest + band, as_good)
             picked = touching[_farthest_spread(_flat(world_v[near_v[touching]], normal), first, MAX_TOUCH_POINTS)]
             if not len(on_part):  # the cloud does not touch this part: its vertices join
                 missing.append(picked)
                 held_points.append(world_v[near_v[picked]])
                 held_normals.append(_unit(grad[picked]))
                 continue
+            if not complete:
+                partial.append((len(held_points), part, lowest + band))
             held_points.append(world_c[on_part])
             held_normals.append(normals_c)
-            if support_offset(world_c[on_part], normal, com) > support_offset(world_v[near_v[touching]], normal, com):
-                worse.append(picked)
+            if not as_good(on_part):
+                worse.append((picked, _unit(grad[picked])))
         joining = missing
+        if worse:  # the LPs need every touching point of the parts that stopped early
+            for slot, part, threshold in partial:
+                on_part, held_normals[slot], _ = _touching(part, env, world_c, coarse_c, threshold)
+                held_points[slot] = world_c[on_part]
         if worse and not holds_statically(problem, step, np.vstack(held_points), np.vstack(held_normals)):
-            joining = missing + worse
+            more_points = [world_v[near_v[picked]] for picked, _ in worse]
+            more_normals = [normals for _, normals in worse]
+            if holds_statically(problem, step, np.vstack(held_points + more_points),
+                                np.vstack(held_normals + more_normals)):
+                joining = missing + [picked for picked, _ in worse]  # they hold it where the cloud cannot
         out.extend(vertices[near_v[picked]] for picked in joining)
     return np.unique(np.vstack(out), axis=0) if out else np.zeros((0, 3))
 

@@ -203,17 +203,22 @@ def test_support_points_pick_the_corner_that_cancels_the_tipping_torque():
 
 
 def test_deepest_penetration_answers_again_only_for_the_same_poses():
-    """The one-entry memo of deepest_penetration: the same poses give the same answer
-    without a new query, other poses (or the other mode) a fresh one, and going back is
-    right again."""
+    """The one-entry memo of deepest_penetration: the same poses (and mode) give the same
+    answer without a new query; other poses, the other mode, or the caller's array changed
+    in place get a fresh one, and going back is right again."""
     cloud = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, -0.02]])
     closest = ClosestPoints(cloud, HalfSpace([0.0, 0.0, 1.0], 0.0))
+    queries = []
+    measure = closest._deepest_penetration
+    closest._deepest_penetration = lambda *args: queries.append(1) or measure(*args)
     R = np.tile(np.eye(3), (2, 1, 1))
     high = np.array([[0.0, 0.0, 0.05], [0.0, 0.0, 0.03]])
     low = np.array([[0.0, 0.0, 0.05], [0.0, 0.0, 0.01]])
     assert closest.deepest_penetration(R, high) == 0.0
-    assert closest.deepest_penetration(R, low, exact=True) == pytest.approx(0.01)
-    assert closest.deepest_penetration(R, low) == pytest.approx(0.01)
+    assert closest.deepest_penetration(R, high.copy()) == 0.0 and len(queries) == 1  # the memo
+    assert closest.deepest_penetration(R, low, exact=np.True_) == pytest.approx(0.01)
+    assert closest.deepest_penetration(R, low, exact=True) == pytest.approx(0.01) and len(queries) == 2
+    assert closest.deepest_penetration(R, low) == pytest.approx(0.01) and len(queries) == 3  # the other mode
     low[1, 2] = 0.005  # the caller's array changed in place: a new answer
-    assert closest.deepest_penetration(R, low) == pytest.approx(0.015)
-    assert closest.deepest_penetration(R, high) == 0.0
+    assert closest.deepest_penetration(R, low) == pytest.approx(0.015) and len(queries) == 4
+    assert closest.deepest_penetration(R, high) == 0.0 and len(queries) == 5
