@@ -1,6 +1,8 @@
 """Touch points (stocs_pin.touch): the support polygon and the static-balance LP that decide
 whether the mesh vertices an object rests on join its cloud."""
 
+from dataclasses import replace
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -48,6 +50,14 @@ def test_static_balance_of_a_box_on_its_corners():
     assert len(edge) == 2
     assert not holds_statically(p, 0, edge, normals[:2])
     assert not holds_statically(p, 0, np.zeros((0, 3)), np.zeros((0, 3)))
+    # A lower force bound applies to the solver's index points, not to every touching point:
+    # the bottom face's hundreds of cloud points still hold it.
+    strict = replace(p, bounds=replace(p.bounds, force=(0.01, 10.0)))
+    face = task.points[task.points[:, 2] < task.points[:, 2].min() + 1e-9] @ p.start.rotation.T + p.start.translation
+    assert len(face) * 0.01 > p.body.mass * 9.81
+    assert holds_statically(strict, 0, face, np.tile(UP, (len(face), 1)))
+    with pytest.raises(ValueError, match="start"):
+        holds_statically(p, 3, corners, normals)
 
 
 def test_a_dense_spheres_touching_point_beside_the_pole_gets_the_pole():
