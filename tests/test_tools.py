@@ -91,3 +91,42 @@ def test_task_variants_round_trip_every_builtin_file_and_change_one_thing(load_t
     assert load_task(path).problem.goal.translation == pytest.approx(start + 0.6 * (goal - start))
     with open(files["box_pivot"], "rb") as stream:
         assert tool.VARIANTS["short"](tomllib.load(stream)) is None
+
+
+def test_yaw_variants_turn_the_whole_scene(load_tool, tmp_path):
+    """The quarter-turn variant is the same problem in other world axes: box_step (a plane
+    and a box) and box_wall (a mesh) read back with the start turned about the vertical
+    through YAW_PIVOT, the robot's contact unchanged in the object frame, the environment's
+    distance at every turned cloud point equal to the original's, and the bounds the turned
+    boxes. The 30 deg turn keeps the distances of the start's cloud too."""
+    import tomllib
+
+    from stocs_pin.tasks import builtin_tasks, load_task
+
+    tool = load_tool("task_variants")
+    files = builtin_tasks()
+    for name in ("box_step", "box_wall"):
+        original = load_task(files[name])
+        for kind, degrees in (("yaw90", 90.0), ("yaw30", 30.0)):
+            with open(files[name], "rb") as stream:
+                data = tool.VARIANTS[kind](tool._absolute_paths(tomllib.load(stream), files[name].parent))
+            path = tmp_path / f"{name}__{kind}.toml"
+            path.write_text(tool.to_toml(data))
+            turned = load_task(path)
+            Rz = pin.exp3(np.array([0.0, 0.0, np.radians(degrees)]))
+            c = tool.YAW_PIVOT
+            for a, b in ((original.problem.start, turned.problem.start), (original.problem.goal, turned.problem.goal)):
+                np.testing.assert_allclose(b.rotation, Rz @ a.rotation, atol=1e-12)
+                np.testing.assert_allclose(b.translation, Rz @ (a.translation - c) + c, atol=1e-12)
+            np.testing.assert_allclose(turned.problem.robot.points, original.problem.robot.points)
+            world = original.points @ original.problem.start.rotation.T + original.problem.start.translation
+            near = world[original.problem.environment.distance(world) < 0.02]
+            assert len(near) > 10
+            exact = original.problem.environment.evaluate_exact(near)[0]
+            exact_turned = turned.problem.environment.evaluate_exact((near - c) @ Rz.T + c)[0]
+            np.testing.assert_allclose(exact_turned, exact, atol=1e-9)
+            if kind == "yaw90":
+                lo, hi = original.problem.bounds.position
+                lo_t, hi_t = turned.problem.bounds.position
+                np.testing.assert_allclose(lo_t, [c[0] - (hi[1] - c[1]), c[1] + lo[0] - c[0], lo[2]], atol=1e-12)
+                np.testing.assert_allclose(hi_t, [c[0] - (lo[1] - c[1]), c[1] + hi[0] - c[0], hi[2]], atol=1e-12)

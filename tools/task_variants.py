@@ -12,7 +12,11 @@ everywhere. The variants:
   is not on the motion's arc);
 - ``dense``: the object's cloud sampled at 0.7x its resolution (about twice the points);
 - ``grid8``: mesh environments baked onto 8 mm grids instead of their own (5 mm): the
-  broad phase changes, the index points' distances stay exact.
+  broad phase changes, the index points' distances stay exact;
+- ``yaw90`` / ``yaw30``: the whole scene turned about the vertical through (0.5, 0.5): the
+  same physics in other world axes (tangent bases, the oracle's disturbances and the
+  grids are axis-aligned); the bounds become the boxes around the turned ones (the same
+  for the quarter turn, looser for 30 deg).
 
 Each variant is written as a task file and read back with `load_task`, so it passes the
 same validation as the originals (start and goal resting, robot contacts on the surface).
@@ -94,17 +98,97 @@ def _grid8(data):
     return data
 
 
+#: The vertical axis the ``yaw`` variants turn the scene about (through the middle of the
+#: built-in tasks' [0, 1] x [0, 1] floor).
+YAW_PIVOT = np.array([0.5, 0.5, 0.0])
+
+
+def _turned_quaternion(table: dict, Rz: np.ndarray) -> None:
+    """The orientation of ``table`` (``quaternion_xyzw`` or ``_wxyz``) turned by ``Rz``, in place."""
+    for key, order in (("quaternion_xyzw", [0, 1, 2, 3]), ("quaternion_wxyz", [1, 2, 3, 0])):
+        if key in table:
+            xyzw = np.array(table[key], dtype=float)[order]
+            R = pin.Quaternion(xyzw).normalized().matrix()
+            turned = pin.Quaternion(Rz @ R).coeffs()  # (x, y, z, w)
+            table[key] = turned[np.argsort(order)].tolist() if key == "quaternion_wxyz" else turned.tolist()
+
+
+def _box_hull(lower, upper, Rz: np.ndarray, centre: np.ndarray):
+    """The axis-aligned box around the box [lower, upper] turned by ``Rz`` about ``centre``
+    (exact for quarter turns; infinite sides stay infinite)."""
+    lower, upper = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
+    corners = np.array([[(lower, upper)[i >> k & 1][k] for k in range(3)] for i in range(8)])
+    with np.errstate(invalid="ignore"):  # inf * 0 in the turn: the zero entries do not move it
+        turned = np.array([[np.nansum(Rz[r] * (c - centre)) for r in range(3)] for c in corners]) + centre
+    # inf - inf (an infinite side mixed into another axis): that side is unbounded.
+    return (np.where(np.isnan(turned), -np.inf, turned).min(axis=0).tolist(),
+            np.where(np.isnan(turned), np.inf, turned).max(axis=0).tolist())
+
+
+def _yaw(degrees: float):
+    """The whole scene turned by ``degrees`` about the vertical through YAW_PIVOT: the same
+    physics in other world axes (the robot's contact is in the object frame). Position and
+    velocity bounds become the boxes around the turned ones, the same for quarter turns,
+    looser otherwise."""
+    Rz = pin.exp3(np.array([0.0, 0.0, np.radians(degrees)]))
+    c = YAW_PIVOT
+
+    def point(p):
+        return (Rz @ (np.asarray(p, dtype=float) - c) + c).tolist()
+
+    def turn(data):
+        for part in data.get("environment", []):
+            kind = part.get("type")
+            if kind == "plane":
+                n = np.asarray(part.get("normal", [0.0, 0.0, 1.0]), dtype=float)
+                turned = Rz @ n
+                part["normal"] = turned.tolist()
+                part["offset"] = float(part.get("offset", 0.0)) - float(n @ c) + float(turned @ c)
+            elif kind == "sphere":
+                part["center"] = point(part["center"])
+            elif kind == "capsule":
+                part["p0"], part["p1"] = point(part["p0"]), point(part["p1"])
+            elif kind in ("box", "mesh"):
+                # box: its centre; mesh: v_w = R (scale v) + position, so the translation turns about c.
+                part["position"] = point(part.get("position", [0.0, 0.0, 0.0]))
+                if not any(k in part for k in ("quaternion_xyzw", "quaternion_wxyz")):
+                    part["quaternion_xyzw"] = [0.0, 0.0, 0.0, 1.0]
+                _turned_quaternion(part, Rz)
+                if "bounds" in part:
+                    part["bounds"] = list(_box_hull(part["bounds"][0], part["bounds"][1], Rz, c))
+            else:
+                raise ValueError(f"the yaw variant does not know environment type {kind!r}")
+        for pose in (data["start"], data["goal"]):
+            pose["position"] = point(pose["position"])
+            _turned_quaternion(pose, Rz)
+        arm = data.get("arm")
+        if arm is not None and "base" in arm:
+            x, y, z, yaw = arm["base"]
+            arm["base"] = point([x, y, z]) + [yaw + np.radians(degrees)]
+        settings = data.setdefault("settings", {})
+        if "gravity" in settings:
+            settings["gravity"] = (Rz @ np.asarray(settings["gravity"], dtype=float)).tolist()
+        bounds = data.setdefault("bounds", {})
+        if "position" in bounds:
+            bounds["position"] = list(_box_hull(*bounds["position"], Rz, c))
+        if "velocity" in bounds:
+            bounds["velocity"] = list(_box_hull(*bounds["velocity"], Rz, np.zeros(3)))
+        return data
+
+    return turn
+
+
 VARIANTS = {"heavy": _heavy, "light": _light, "mu06": _mu06, "steps": _steps, "short": _short,
-            "dense": _dense, "grid8": _grid8}
+            "dense": _dense, "grid8": _grid8, "yaw90": _yaw(90.0), "yaw30": _yaw(30.0)}
 
 
 def _toml_value(value) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, int):
-        return str(value)
+        return str(int(value))
     if isinstance(value, float):
-        return repr(value)  # inf, -inf and nan are TOML too
+        return repr(float(value))  # inf, -inf and nan are TOML too (float(): numpy's repr is not)
     if isinstance(value, str):
         return json.dumps(value)  # a JSON string is a valid TOML basic string (escapes included)
     if isinstance(value, list):
