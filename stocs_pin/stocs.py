@@ -115,11 +115,12 @@ class StocsOptions:
             those within ``loaded_gap_tolerance`` of its closest vertex, or 5e-5 m when
             that is ``inf``; at most :data:`MAX_TOUCH_POINTS`, spread over the support
             polygon) join the cloud before the first oracle call, where the cloud comes no
-            closer to that part than that, or where its touching points hold the centre of
-            mass worse than those vertices and cannot hold the object at rest
-            (:func:`~stocs_pin.touch.touch_vertices`; ``StocsResult.refined_points``).
-            The start and goal are fixed and static, so the object must rest there on its
-            true support: a sphere sampled every 3.6 mm misses its lowest point by 0.2 mm,
+            closer to that part than that, or where those vertices surround the centre of
+            mass, the cloud's touching points do not and cannot balance the object, and the
+            vertices can (:func:`~stocs_pin.touch.touch_vertices`;
+            ``StocsResult.refined_points``).
+            The start is fixed and at rest and the goal fixed within its tolerance, so the
+            object must be held there on its true support: a sphere sampled every 3.6 mm misses its lowest point by 0.2 mm,
             and no cloud point under its centre can carry it (plane_sphere, sphere_roll).
             False: the cloud as given. Default True.
         deep_candidates: the closest point of a step that penetrates deeper than
