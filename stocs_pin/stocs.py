@@ -120,9 +120,9 @@ class StocsOptions:
             vertices can (:func:`~stocs_pin.touch.touch_vertices`;
             ``StocsResult.refined_points``).
             The start is fixed and at rest and the goal fixed within its tolerance, so the
-            object must be held there on its true support: a sphere sampled every 3.6 mm misses its lowest point by 0.2 mm,
-            and no cloud point under its centre can carry it (plane_sphere, sphere_roll).
-            False: the cloud as given. Default True.
+            object must be held there on its true support: a sphere sampled every 3.6 mm
+            misses its lowest point by 0.2 mm, and no cloud point under its centre can carry
+            it (plane_sphere, sphere_roll). False: the cloud as given. Default True.
         deep_candidates: the closest point of a step that penetrates deeper than
             ``penetration_tolerance`` joins the step's index set even within
             ``oracle.uniqueness`` of an index point: that point evidently does not keep it
