@@ -68,6 +68,8 @@ Schema (SI units: m, kg, s, N, rad; all paths relative to the task file)
     position = [x, y, z]               # world position of the object frame origin
     quaternion_xyzw = [x, y, z, w]     # exactly one of quaternion_xyzw (Pinocchio order)
     # quaternion_wxyz = [w, x, y, z]   # ... or quaternion_wxyz (converted); unit norm (1e-5)
+    settle = false                     # optional: replace the pose by the one it comes to
+                                       # rest in when set down there (settled_placement)
 
     [settings]                         # optional; defaults shown
     n_steps = 11; dt = 0.1; friction = 1.0; friction_edges = 6
@@ -99,7 +101,8 @@ phase, exact distances where it says a point is inside: ``sdf.exact_deepest``) m
 Public API: :func:`load_task`, :class:`Task`, :data:`TaskOracleParameters` (an alias of
 :class:`~stocs_pin.oracle.OracleOptions`),
 :class:`EnvironmentPart`, :class:`TaskError`, :func:`builtin_tasks`, :func:`load_builtin`,
-:func:`clearance` and :func:`rest_placement` (used to write the built-in tasks' poses).
+:func:`clearance`, :func:`rest_placement` (used to write the built-in tasks' poses) and
+:func:`settled_placement` (``settle = true``).
 """
 
 from __future__ import annotations
@@ -141,6 +144,7 @@ __all__ = [
     "load_builtin",
     "load_task",
     "rest_placement",
+    "settled_placement",
 ]
 
 def _models_dir() -> Path:
@@ -286,6 +290,109 @@ def rest_placement(
             return out
         out.translation = out.translation - np.array([0.0, 0.0, gap])
     raise ValueError(f"rest_placement did not converge (last min phi {gap:.3e} m)")
+
+
+#: One settling round may lower the object by at most this much (m) and tilt it by at most
+#: this much (rad): the LP's linearised gaps stay accurate; rounds add up.
+SETTLE_STEP = (2e-3, 0.02)
+#: Cloud points whose gap is below this (m) enter the settling LP: what one round can close.
+SETTLE_BAND = 5e-3
+
+
+def settled_placement(
+    environment: SignedDistanceField,
+    points: np.ndarray,
+    placement: pin.SE3,
+    com: np.ndarray,
+    gravity: np.ndarray = GRAVITY,
+    *,
+    tolerance: float = 1e-9,
+    max_rounds: int = 50,
+) -> pin.SE3:
+    """The placement in which the object comes to rest when set down at ``placement``.
+
+    :func:`rest_placement` only lowers the object until its lowest point touches; on a
+    scanned, uneven surface that leaves a flat face resting on one vertex, where it cannot
+    balance. Here the object is lowered along gravity *and tilted* about its centre of mass
+    (heading and horizontal position kept) until it rests on points that hold the centre.
+
+    First the cloud's lowest point is brought to the surface along gravity. Then each round
+    solves one LP in the drop ``s`` along gravity and the tilt ``w`` (perpendicular to
+    gravity, about the centre of mass ``c``): maximise ``s`` subject to the linearised gaps
+    ``phi_i + n_i . (s g + w x (p_i - c)) >= 0`` of the points within :data:`SETTLE_BAND`,
+    with each move bounded by :data:`SETTLE_STEP`. Its optimum lowers the centre of mass as
+    far as the contacts allow; its multipliers are frictionless normal forces that balance
+    the weight on the points it rests on (generically three), so their hull holds the
+    centre along gravity. Rounds stop when no point moves by more than ``tolerance``; a
+    last shift along gravity makes the lowest point touch exactly (exact distances).
+
+    Args:
+        environment: the environment's signed distance.
+        points: (n, 3) object-frame cloud, m.
+        placement: ``oMb`` where the object is set down.
+        com: object-frame centre of mass, m.
+        gravity: world gravity, m/s^2 (only its direction is used).
+        tolerance: convergence on the largest point move of a round, m.
+        max_rounds: LP rounds before giving up.
+
+    Raises:
+        ValueError: bad arguments, no point within reach of the environment, an
+        infeasible round, or no convergence in ``max_rounds``.
+    """
+    from scipy.optimize import linprog
+
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or not len(pts):
+        raise ValueError(f"settled_placement needs (n, 3) points, got shape {pts.shape}")
+    down = np.asarray(gravity, dtype=np.float64)
+    if down.shape != (3,) or not np.linalg.norm(down) > 0:
+        raise ValueError(f"gravity must be a nonzero 3-vector, got {gravity!r}")
+    down = down / np.linalg.norm(down)
+    # Two unit axes perpendicular to gravity: the tilt's coordinates.
+    e1 = np.cross(down, np.eye(3)[int(np.argmin(np.abs(down)))])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(down, e1)
+    R, x = placement.rotation.copy(), placement.translation.copy()
+    reach = np.linalg.norm(pts - com, axis=1).max()
+    drop, tilt = SETTLE_STEP
+
+    def gaps(R, x):
+        world = pts @ R.T + x
+        return world, environment.distance(world)
+
+    world, phi = gaps(R, x)
+    lowest = float(np.min(phi))
+    x = x + lowest * down  # the lowest point touches (exact on a level support)
+    moved = np.inf
+    for _ in range(int(max_rounds)):
+        world, phi = gaps(R, x)
+        near = np.flatnonzero(phi < SETTLE_BAND)
+        if not len(near):
+            raise ValueError(f"no object point within {SETTLE_BAND * 1e3:g} mm of the environment "
+                             f"(lowest gap {float(np.min(phi)):.3g} m)")
+        phi_n, grad = environment.evaluate_exact(world[near])
+        normal = grad / np.linalg.norm(grad, axis=1, keepdims=True)
+        c = R @ com + x
+        lever = np.cross(world[near] - c, normal)  # n . (w x r) = w . (r x n)
+        A = -np.column_stack([normal @ down, lever @ e1, lever @ e2])
+        res = linprog([-1.0, 0.0, 0.0], A_ub=A, b_ub=phi_n,
+                      bounds=[(-drop, drop), (-tilt, tilt), (-tilt, tilt)], method="highs")
+        if res.status != 0:
+            raise ValueError(f"settling LP failed ({res.message})")
+        s, w1, w2 = res.x
+        w = w1 * e1 + w2 * e2
+        turn = pin.exp3(w)
+        x = c + s * down + turn @ (x - c)
+        R = turn @ R
+        moved = abs(s) + np.linalg.norm(w) * reach
+        if moved <= tolerance:
+            break
+    else:
+        raise ValueError(f"settled_placement did not converge in {max_rounds} rounds (last move {moved:.3g} m)")
+    world, phi = gaps(R, x)
+    near = np.flatnonzero(phi < SETTLE_BAND)
+    x = x + float(np.min(environment.evaluate_exact(world[near])[0])) * down
+    return pin.SE3(R, x)
 
 
 # =========================================================================== validation helpers
@@ -470,7 +577,7 @@ _ENV_KEYS = {
 }  # fmt: skip
 _ROBOT_KEYS = {"points", "normals", "friction", "force_limit"}
 _ARM_KEYS = {"robot", "base", "patch_x", "tool_offset_position", "tool_offset_rpy", "point_contact"}
-_POSE_KEYS = {"position", "quaternion_xyzw", "quaternion_wxyz"}
+_POSE_KEYS = {"position", "quaternion_xyzw", "quaternion_wxyz", "settle"}
 _SETTINGS_KEYS = {"n_steps", "dt", "friction", "friction_edges", "sliding", "quasi_dynamic",
                   "start_tolerance", "goal_tolerance", "gravity"}  # fmt: skip
 _BOUNDS_KEYS = {"position", "velocity", "angular_velocity", "force"}
@@ -870,6 +977,15 @@ def load_task(path: str | os.PathLike, *, cache_dir: str | os.PathLike | None = 
     parts = _read_environment(label, data["environment"], base, cache_dir)
     environment = parts[0].sdf if len(parts) == 1 else Union([p.sdf for p in parts])
 
+    poses = {"start": start, "goal": goal}
+    for key, pose in poses.items():
+        table = section(key, _POSE_KEYS)
+        if table.boolean("settle", False):
+            try:
+                poses[key] = settled_placement(environment, points, pose, body.com, gravity)
+            except ValueError as exc:
+                table.key_error("settle", f"= true, but the pose cannot be settled: {exc}")
+    start, goal = poses["start"], poses["goal"]
     _check_pose(label, "start", start, bounds, environment, points, start_tolerance)
     _check_pose(label, "goal", goal, bounds, environment, points, goal_tolerance)
 

@@ -24,6 +24,7 @@ from stocs_pin.tasks import (
     load_builtin,
     load_task,
     rest_placement,
+    settled_placement,
 )
 
 BUILTIN = ["blob_pivot", "box_board", "box_bowl", "box_corner", "box_ledge", "box_pivot", "box_push",
@@ -185,6 +186,75 @@ def test_rest_placement_and_clearance():
     rest = rest_placement(plane, points, pin.SE3(np.eye(3), np.array([0.1, 0.2, 1.0])))
     np.testing.assert_allclose(rest.translation, [0.1, 0.2, 0.25])
     assert clearance(plane, points, rest) == pytest.approx(0.0, abs=1e-12)
+
+
+def _box_cloud(resolution: float = 0.005) -> np.ndarray:
+    return sample_surface(load_mesh(OBJECTS / "box.obj"), resolution=resolution, seed=0)
+
+
+def test_settled_placement_lays_a_face_flat_on_a_tilted_plane():
+    """Set down level above a plane tilted by 0.02 rad, the cube turns onto it: its bottom
+    face lies in the plane (every bottom point touches) and its z axis is the normal."""
+    normal = pin.exp3(np.array([0.02, -0.01, 0.0])) @ np.array([0.0, 0.0, 1.0])
+    plane = HalfSpace(normal, 0.0)
+    points = _box_cloud()
+    bottom = np.isclose(points[:, 2], -0.025)
+    out = settled_placement(plane, points, pin.SE3(np.eye(3), np.array([0.0, 0.0, 0.03])), np.zeros(3))
+    phi = plane.distance(points @ out.rotation.T + out.translation)
+    np.testing.assert_allclose(phi[bottom], 0.0, atol=1e-9)
+    assert phi.min() >= -1e-12
+    np.testing.assert_allclose(out.rotation[:, 2], normal, atol=1e-9)
+    # Only a tilt: the heading (the rotation's component about the vertical) is unchanged.
+    assert abs(pin.log3(out.rotation) @ [0.0, 0.0, 1.0]) < 1e-4
+
+
+def test_settled_placement_rests_on_points_that_hold_the_centre():
+    """On three bumps of different heights a level drop leaves the cube on the highest one;
+    settled, it touches points whose convex hull (seen along gravity) holds the centre of
+    mass, and nothing penetrates. Checked independently of the LP: the touching points'
+    hull, and non-negative normal forces there that carry the weight without a moment
+    (least squares)."""
+    from scipy.optimize import nnls
+    from scipy.spatial import Delaunay
+
+    from stocs_pin.geometry.sdf import Sphere
+
+    bumps = [((0.010, 0.012, -0.004), 0.005), ((-0.014, 0.004, -0.0045), 0.005), ((0.002, -0.016, -0.0048), 0.005)]
+    env = Union([HalfSpace((0, 0, 1), -0.01)] + [Sphere(c, r) for c, r in bumps])
+    points = _box_cloud(0.0025)
+    com = np.array([0.001, -0.002, 0.0])
+    dropped = rest_placement(env, points, pin.SE3(np.eye(3), np.array([0.0, 0.0, 0.03])))
+    out = settled_placement(env, points, dropped, com)
+    world = points @ out.rotation.T + out.translation
+    phi = env.distance(world)
+    assert phi.min() >= -1e-9
+    touching = phi < 1e-7
+    assert np.count_nonzero(np.abs(env.distance(points @ dropped.rotation.T + dropped.translation)) < 1e-7) < 3
+    assert touching.sum() >= 3
+    centre = out.rotation @ com + out.translation
+    assert Delaunay(world[touching, :2]).find_simplex(centre[:2]) >= 0
+    _, grad = env.evaluate_exact(world[touching])
+    r = world[touching] - centre
+    # Vertical force and horizontal moments of unit normal forces (friction takes the
+    # horizontal forces: the settling moves only along gravity and tilts).
+    moment = np.cross(r, grad)
+    A = np.vstack([grad[:, 2], moment[:, 0], moment[:, 1]])
+    _, residual = nnls(A, np.array([1.0, 0.0, 0.0]))
+    assert residual < 1e-6
+
+
+def test_settle_key_replaces_the_pose_and_is_validated(tmp_path):
+    data = base_task()
+    data["start"]["position"] = [0.5, 0.5, 0.0262]
+    data["start"]["settle"] = True
+    task = load_task(write(tmp_path, data, "settle.toml"))
+    np.testing.assert_allclose(task.problem.start.translation, [0.5, 0.5, 0.025], atol=1e-9)
+    np.testing.assert_allclose(task.problem.goal.translation, [0.6, 0.5, 0.025])
+    data["goal"]["settle"] = 1
+    with pytest.raises(TaskError, match=re.escape("[goal] settle must be true or false")):
+        load_task(write(tmp_path, data, "bad_settle.toml"))
+    with pytest.raises(ValueError, match="gravity"):
+        settled_placement(HalfSpace(), _box_cloud(0.01), pin.SE3.Identity(), np.zeros(3), np.zeros(3))
 
 
 # --------------------------------------------------------------------------- valid variants
