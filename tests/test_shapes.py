@@ -23,6 +23,7 @@ GENERATORS = {
     "slope": lambda: shapes.slope(20.0),
     "bowl": lambda: shapes.bowl(0.1, resolution=21),
     "curve": lambda: shapes.curve(0.03, resolution=21),
+    "scanned_table": lambda: shapes.scanned_table(resolution=21),
 }
 
 
@@ -121,3 +122,17 @@ def test_shipped_models_are_up_to_date_small_and_closed(tmp_path, repo_root, loa
         if committed.suffix == ".obj":
             mesh = load_mesh(committed)
             assert mesh.is_watertight() and mesh.signed_volume > 0, committed
+
+
+def test_scanned_table_heights_are_noise_and_waviness_about_zero():
+    """The top's heights (vertices above the bottom) have the requested noise about the
+    waviness, and the same seed gives the same table."""
+    mesh = shapes.scanned_table(noise=2e-4, waviness=5e-4, resolution=61, seed=3)
+    top = mesh.vertices[mesh.vertices[:, 2] > -0.1]
+    assert len(top) == 61 * 61
+    x, y, z = top.T
+    wave = 5e-4 * np.sin(2.0 * np.pi * x / 0.3 + 1.0) * np.cos(2.0 * np.pi * y / 0.4)
+    assert np.std(z - wave) == pytest.approx(2e-4, rel=0.05)
+    assert abs(np.mean(z - wave)) < 2e-5
+    np.testing.assert_array_equal(mesh.vertices, shapes.scanned_table(2e-4, 5e-4, resolution=61, seed=3).vertices)
+    assert not np.array_equal(mesh.vertices, shapes.scanned_table(2e-4, 5e-4, resolution=61, seed=4).vertices)

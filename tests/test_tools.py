@@ -130,3 +130,25 @@ def test_yaw_variants_turn_the_whole_scene(load_tool, tmp_path):
                 lo_t, hi_t = turned.problem.bounds.position
                 np.testing.assert_allclose(lo_t, [c[0] - (hi[1] - c[1]), c[1] + lo[0] - c[0], lo[2]], atol=1e-12)
                 np.testing.assert_allclose(hi_t, [c[0] - (lo[1] - c[1]), c[1] + hi[0] - c[0], hi[2]], atol=1e-12)
+
+
+def test_scan_variant_puts_the_resting_tasks_on_a_scanned_table(load_tool):
+    """The ``scan`` variant swaps the plane for the scanned table (written once, the
+    generator's bytes) and settles start and goal; tasks held up by the robot get none."""
+    import tomllib
+
+    from stocs_pin.geometry.mesh import load_mesh
+    from stocs_pin.geometry.shapes import scanned_table
+    from stocs_pin.tasks import builtin_tasks
+
+    tool = load_tool("task_variants")
+    files = builtin_tasks()
+    with open(files["box_push"], "rb") as stream:
+        data = tool.VARIANTS["scan"](tool._absolute_paths(tomllib.load(stream), files["box_push"].parent))
+    assert data["environment"] == [{"type": "mesh", "mesh": str(tool.SCAN_TABLE), "resolution": 0.005}]
+    assert data["start"]["settle"] is True and data["goal"]["settle"] is True
+    np.testing.assert_allclose(load_mesh(tool.SCAN_TABLE).vertices,
+                               scanned_table(2e-4, 5e-4, resolution=61, seed=0).vertices, atol=1e-9)
+    for name in ("blob_pivot", "cylinder_rim_roll", "box_wall"):
+        with open(files[name], "rb") as stream:
+            assert tool.VARIANTS["scan"](tomllib.load(stream)) is None, name

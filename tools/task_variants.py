@@ -16,7 +16,12 @@ everywhere. The variants:
 - ``yaw90`` / ``yaw30``: the whole scene turned about the vertical through (0.5, 0.5): the
   same physics in other world axes (tangent bases, the oracle's disturbances and the
   grids are axis-aligned); the bounds become the boxes around the turned ones (the same
-  for the quarter turn, looser for 30 deg).
+  for the quarter turn, looser for 30 deg);
+- ``scan``: the plane z = 0 replaced by a table top as a depth scan gives it
+  (:func:`stocs_pin.geometry.shapes.scanned_table`: 1.7 cm cells, 0.2 mm height noise at
+  every vertex, 0.5 mm waviness; seed 0), with the start and goal settled on it
+  (``settle = true``). Only for the tasks whose start and goal rest on their own
+  (:data:`SCAN_TASKS`).
 
 Each variant is written as a task file and read back with `load_task`, so it passes the
 same validation as the originals (start and goal resting, robot contacts on the surface).
@@ -41,6 +46,8 @@ import pinocchio as pin
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from stocs_pin.geometry.mesh import save_obj  # noqa: E402
+from stocs_pin.geometry.shapes import scanned_table  # noqa: E402
 from stocs_pin.stocs import solve_task, stocs_options_for  # noqa: E402
 from stocs_pin.tasks import TaskError, builtin_tasks, load_task  # noqa: E402
 
@@ -95,6 +102,27 @@ def _grid8(data):
         return None
     for part in meshes:
         part["resolution"] = 0.008
+    return data
+
+
+#: The plane-z = 0 tasks whose start and goal rest on the table by themselves, so that
+#: settling them on the scanned table keeps the task (blob_pivot and cylinder_rim_roll
+#: hold theirs on an edge or a rim with the robot: settled, they would topple).
+SCAN_TASKS = ("box_push", "box_pivot", "ltool_rotate", "sphere_roll")
+#: The scanned table of the ``scan`` variant, written once per machine (the same bytes).
+SCAN_TABLE = Path(tempfile.gettempdir()) / "stocs_pin_scanned_table_61_0.obj"
+
+
+def _scan(data):
+    if data.get("name") not in SCAN_TASKS:
+        return None
+    if not SCAN_TABLE.is_file():
+        partial = SCAN_TABLE.with_suffix(".partial.obj")
+        save_obj(scanned_table(2e-4, 5e-4, resolution=61, seed=0), partial)
+        partial.replace(SCAN_TABLE)  # atomic: a parallel run never reads half a file
+    data["environment"] = [{"type": "mesh", "mesh": str(SCAN_TABLE), "resolution": 0.005}]
+    for pose in (data["start"], data["goal"]):
+        pose["settle"] = True
     return data
 
 
@@ -179,7 +207,7 @@ def _yaw(degrees: float):
 
 
 VARIANTS = {"heavy": _heavy, "light": _light, "mu06": _mu06, "steps": _steps, "short": _short,
-            "dense": _dense, "grid8": _grid8, "yaw90": _yaw(90.0), "yaw30": _yaw(30.0)}
+            "dense": _dense, "grid8": _grid8, "yaw90": _yaw(90.0), "yaw30": _yaw(30.0), "scan": _scan}
 
 
 def _toml_value(value) -> str:

@@ -37,6 +37,7 @@ __all__ = [
     "open_basket",
     "plane_slab",
     "revolution",
+    "scanned_table",
     "slope",
     "step",
     "wall",
@@ -499,6 +500,29 @@ def curve(
 
 
 # ------------------------------------------------------- scenes of walls, corners, shelves
+def scanned_table(
+    noise: float = 2e-4,
+    waviness: float = 5e-4,
+    size: float = 1.0,
+    depth: float = 0.25,
+    resolution: int = 61,
+    seed: int = 0,
+) -> TriangleMesh:
+    """A table top as a depth scan gives it: a height-field mesh around ``z = 0`` with
+    independent Gaussian height noise of standard deviation ``noise`` (m) at every vertex
+    and a smooth ``waviness`` (m) of 0.3 x 0.4 m wavelength (a warped board). A flat face
+    set on it rests on three or four vertices, generically at a small tilt, and the points
+    that carry it change as it slides."""
+    rng = np.random.default_rng(seed)
+
+    def height(x, y):
+        return (waviness * np.sin(2.0 * np.pi * x / 0.3 + 1.0) * np.cos(2.0 * np.pi * y / 0.4)
+                + rng.normal(0.0, noise, size=np.shape(x)))
+
+    return heightfield_solid(height, size, depth, resolution,
+                             source=f"scanned_table(noise={noise}, waviness={waviness}, seed={seed})")
+
+
 def cell_union(xs, ys, zs, occupied, source: str | None = None) -> TriangleMesh:
     """The boundary of a union of cells of a rectilinear grid, as one closed mesh.
 
