@@ -314,17 +314,24 @@ def settled_placement(
     :func:`rest_placement` only lowers the object until its lowest point touches; on a
     scanned, uneven surface that leaves a flat face resting on one vertex, where it cannot
     balance. Here the object is lowered along gravity *and tilted* about its centre of mass
-    (heading and horizontal position kept) until it rests on points that hold the centre.
+    (turned about horizontal axes only, the centre's horizontal position kept) until it
+    rests on points that hold the centre.
 
-    First the cloud's lowest point is brought to the surface along gravity. Then each round
-    solves one LP in the drop ``s`` along gravity and the tilt ``w`` (perpendicular to
-    gravity, about the centre of mass ``c``): maximise ``s`` subject to the linearised gaps
-    ``phi_i + n_i . (s g + w x (p_i - c)) >= 0`` of the points within :data:`SETTLE_BAND`,
-    with each move bounded by :data:`SETTLE_STEP`. Its optimum lowers the centre of mass as
-    far as the contacts allow; its multipliers are frictionless normal forces that balance
-    the weight on the points it rests on (generically three), so their hull holds the
-    centre along gravity. Rounds stop when no point moves by more than ``tolerance``; a
-    last shift along gravity makes the lowest point touch exactly (exact distances).
+    First the cloud's lowest point is brought to the surface along gravity (``down`` its
+    direction; exact on a level support, so on a steep one the object may stay out of
+    reach and the function raises). Then each round solves one LP in the drop ``s`` and the
+    tilt ``w`` (perpendicular to gravity, about the centre of mass ``c``): maximise ``s``
+    subject to the linearised gaps
+    ``phi_i + n_i . (s down + w x (p_i - c)) >= 0`` of the points within
+    :data:`SETTLE_BAND`, each move bounded by :data:`SETTLE_STEP` (a round whose drop
+    reaches its bound falls without turning: its tilt is not determined). Its optimum lowers the
+    centre of mass as far as the contacts allow. Its multipliers are normal forces at the
+    points it rests on (generically three) that carry the weight's component along gravity
+    with no moment about the horizontal axes; on a level support their hull therefore holds
+    the centre. Where the normals lean, the horizontal remainder of those forces is left to
+    friction, which is not checked here. Rounds stop when no point moves by more than
+    ``tolerance``; a last shift along gravity makes the lowest point touch exactly (exact
+    distances).
 
     Args:
         environment: the environment's signed distance.
@@ -355,14 +362,14 @@ def settled_placement(
     R, x = placement.rotation.copy(), placement.translation.copy()
     reach = np.linalg.norm(pts - com, axis=1).max()
     drop, tilt = SETTLE_STEP
+    bounds = [(-drop, drop), (-tilt, tilt), (-tilt, tilt)]
 
     def gaps(R, x):
         world = pts @ R.T + x
         return world, environment.distance(world)
 
     world, phi = gaps(R, x)
-    lowest = float(np.min(phi))
-    x = x + lowest * down  # the lowest point touches (exact on a level support)
+    x = x + float(np.min(phi)) * down  # the lowest point touches (exact on a level support)
     moved = np.inf
     for _ in range(int(max_rounds)):
         world, phi = gaps(R, x)
@@ -371,16 +378,17 @@ def settled_placement(
             raise ValueError(f"no object point within {SETTLE_BAND * 1e3:g} mm of the environment "
                              f"(lowest gap {float(np.min(phi)):.3g} m)")
         phi_n, grad = environment.evaluate_exact(world[near])
-        normal = grad / np.linalg.norm(grad, axis=1, keepdims=True)
+        normal = grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-12)
         c = R @ com + x
         lever = np.cross(world[near] - c, normal)  # n . (w x r) = w . (r x n)
         A = -np.column_stack([normal @ down, lever @ e1, lever @ e2])
-        res = linprog([-1.0, 0.0, 0.0], A_ub=A, b_ub=phi_n,
-                      bounds=[(-drop, drop), (-tilt, tilt), (-tilt, tilt)], method="highs")
+        res = linprog([-1.0, 0.0, 0.0], A_ub=A, b_ub=phi_n, bounds=bounds, method="highs")
         if res.status != 0:
             raise ValueError(f"settling LP failed ({res.message})")
         s, w1, w2 = res.x
-        w = w1 * e1 + w2 * e2
+        # A full drop is a free fall: no contact determines the tilt (the LP would return any
+        # within its bounds, and the object would wobble down and end turned).
+        w = np.zeros(3) if s >= drop * (1.0 - 1e-9) else w1 * e1 + w2 * e2
         turn = pin.exp3(w)
         x = c + s * down + turn @ (x - c)
         R = turn @ R
@@ -962,6 +970,7 @@ def load_task(path: str | os.PathLike, *, cache_dir: str | os.PathLike | None = 
     oracle = _read_oracle(section("oracle", _ORACLE_KEYS))
     start = section("start", _POSE_KEYS).placement()
     goal = section("goal", _POSE_KEYS).placement()
+    settle = {key: section(key, _POSE_KEYS).boolean("settle", False) for key in ("start", "goal")}
     robot = _read_robot(section("robot", _ROBOT_KEYS)) if "robot" in data else None
     force_limit = (_read_force_limit(section("robot", _ROBOT_KEYS), n_steps, bounds)
                    if "robot" in data else None)
@@ -978,13 +987,11 @@ def load_task(path: str | os.PathLike, *, cache_dir: str | os.PathLike | None = 
     environment = parts[0].sdf if len(parts) == 1 else Union([p.sdf for p in parts])
 
     poses = {"start": start, "goal": goal}
-    for key, pose in poses.items():
-        table = section(key, _POSE_KEYS)
-        if table.boolean("settle", False):
-            try:
-                poses[key] = settled_placement(environment, points, pose, body.com, gravity)
-            except ValueError as exc:
-                table.key_error("settle", f"= true, but the pose cannot be settled: {exc}")
+    for key in (k for k, wanted in settle.items() if wanted):
+        try:
+            poses[key] = settled_placement(environment, points, poses[key], body.com, gravity)
+        except ValueError as exc:
+            raise TaskError(f"{label}: [{key}] settle = true, but the pose cannot be settled: {exc}") from None
     start, goal = poses["start"], poses["goal"]
     _check_pose(label, "start", start, bounds, environment, points, start_tolerance)
     _check_pose(label, "goal", goal, bounds, environment, points, goal_tolerance)

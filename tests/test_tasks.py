@@ -210,21 +210,27 @@ def test_settled_placement_lays_a_face_flat_on_a_tilted_plane():
 
 def test_settled_placement_rests_on_points_that_hold_the_centre():
     """On three bumps of different heights a level drop leaves the cube on the highest one;
-    settled, it touches points whose convex hull (seen along gravity) holds the centre of
-    mass, and nothing penetrates. Checked independently of the LP: the touching points'
-    hull, and non-negative normal forces there that carry the weight without a moment
-    (least squares)."""
+    settled, tilted about its centre of mass, it touches three or more points that carry its
+    weight, and nothing penetrates. Checked independently of the LP: non-negative normal
+    forces there that carry the weight without a moment (least squares), and the touching
+    points' hull, seen along gravity, about the centre."""
     from scipy.optimize import nnls
-    from scipy.spatial import Delaunay
+    from scipy.spatial import ConvexHull
 
     from stocs_pin.geometry.sdf import Sphere
 
-    bumps = [((0.010, 0.012, -0.004), 0.005), ((-0.014, 0.004, -0.0045), 0.005), ((0.002, -0.016, -0.0048), 0.005)]
-    env = Union([HalfSpace((0, 0, 1), -0.01)] + [Sphere(c, r) for c, r in bumps])
+    # Domes of radius 0.2 m whose tops differ by up to 0.8 mm: gentle bumps, as on a scan
+    # (where the normals lean, friction carries part of the load and the hull test is moot).
+    tops = [(0.010, 0.012, -0.004), (-0.014, 0.004, -0.0045), (0.002, -0.016, -0.0048)]
+    env = Union([HalfSpace((0, 0, 1), -0.01)] + [Sphere(np.add(top, (0.0, 0.0, -0.2)), 0.2) for top in tops])
     points = _box_cloud(0.0025)
-    com = np.array([0.001, -0.002, 0.0])
+    com = np.array([-0.006, 0.002, 0.006])  # well off the frame origin: the tilt is about it
     dropped = rest_placement(env, points, pin.SE3(np.eye(3), np.array([0.0, 0.0, 0.03])))
     out = settled_placement(env, points, dropped, com)
+    # Heading and horizontal position of the centre kept: only a drop and a tilt about it.
+    np.testing.assert_allclose((out.rotation @ com + out.translation)[:2], (dropped.rotation @ com
+                                                                           + dropped.translation)[:2], atol=1e-12)
+    assert abs(pin.log3(out.rotation)[2]) < 1e-4 and np.linalg.norm(pin.log3(out.rotation)) > 0.01
     world = points @ out.rotation.T + out.translation
     phi = env.distance(world)
     assert phi.min() >= -1e-9
@@ -232,24 +238,38 @@ def test_settled_placement_rests_on_points_that_hold_the_centre():
     assert np.count_nonzero(np.abs(env.distance(points @ dropped.rotation.T + dropped.translation)) < 1e-7) < 3
     assert touching.sum() >= 3
     centre = out.rotation @ com + out.translation
-    assert Delaunay(world[touching, :2]).find_simplex(centre[:2]) >= 0
     _, grad = env.evaluate_exact(world[touching])
     r = world[touching] - centre
-    # Vertical force and horizontal moments of unit normal forces (friction takes the
-    # horizontal forces: the settling moves only along gravity and tilts).
+    # Vertical force and horizontal moments of non-negative normal forces (least squares):
+    # the weight is carried without a moment. What the leaning normals add sideways is
+    # friction's, a small share here; and the hull of the touching points holds the centre
+    # within the lean's lever (normals up to 0.05 rad, 3 cm above the contacts).
     moment = np.cross(r, grad)
     A = np.vstack([grad[:, 2], moment[:, 0], moment[:, 1]])
-    _, residual = nnls(A, np.array([1.0, 0.0, 0.0]))
+    forces, residual = nnls(A, np.array([1.0, 0.0, 0.0]))
     assert residual < 1e-6
+    assert np.linalg.norm(forces @ grad[:, :2]) < 0.1
+    hull = ConvexHull(world[touching, :2])
+    outside = np.max(hull.equations[:, :2] @ centre[:2] + hull.equations[:, 2])
+    assert outside < 0.05 * 0.03
 
 
 def test_settle_key_replaces_the_pose_and_is_validated(tmp_path):
+    """On a table tilted by 0.03 rad both poses, set down level, lie on it after loading; a
+    pose that cannot be settled (5 cm above a 50 deg slope) is refused naming the key."""
     data = base_task()
-    data["start"]["position"] = [0.5, 0.5, 0.0262]
-    data["start"]["settle"] = True
+    normal = [0.0, np.sin(0.03), np.cos(0.03)]
+    data["environment"] = [{"type": "plane", "normal": normal, "offset": 0.0}]
+    for key in ("start", "goal"):
+        data[key]["position"][2] = 0.05
+        data[key]["settle"] = True
     task = load_task(write(tmp_path, data, "settle.toml"))
-    np.testing.assert_allclose(task.problem.start.translation, [0.5, 0.5, 0.025], atol=1e-9)
-    np.testing.assert_allclose(task.problem.goal.translation, [0.6, 0.5, 0.025])
+    for pose in (task.problem.start, task.problem.goal):
+        np.testing.assert_allclose(pose.rotation[:, 2], normal, atol=1e-9)
+        assert clearance(task.problem.environment, task.points, pose) == pytest.approx(0.0, abs=1e-9)
+    data["environment"] = [{"type": "plane", "normal": [np.sin(0.87), 0.0, np.cos(0.87)], "offset": -0.3}]
+    with pytest.raises(TaskError, match=re.escape("[start] settle = true, but the pose cannot be settled")):
+        load_task(write(tmp_path, data, "steep.toml"))
     data["goal"]["settle"] = 1
     with pytest.raises(TaskError, match=re.escape("[goal] settle must be true or false")):
         load_task(write(tmp_path, data, "bad_settle.toml"))

@@ -149,6 +149,6 @@ def test_scan_variant_puts_the_resting_tasks_on_a_scanned_table(load_tool):
     assert data["start"]["settle"] is True and data["goal"]["settle"] is True
     np.testing.assert_allclose(load_mesh(tool.SCAN_TABLE).vertices,
                                scanned_table(2e-4, 5e-4, resolution=61, seed=0).vertices, atol=1e-9)
-    for name in ("blob_pivot", "cylinder_rim_roll", "box_wall"):
+    for name in ("blob_pivot", "cylinder_rim_roll", "sphere_roll", "box_wall"):
         with open(files[name], "rb") as stream:
             assert tool.VARIANTS["scan"](tomllib.load(stream)) is None, name

@@ -21,7 +21,8 @@ everywhere. The variants:
   (:func:`stocs_pin.geometry.shapes.scanned_table`: 1.7 cm cells, 0.2 mm height noise at
   every vertex, 0.5 mm waviness; seed 0), with the start and goal settled on it
   (``settle = true``). Only for the tasks whose start and goal rest on their own
-  (:data:`SCAN_TASKS`).
+  (:data:`SCAN_TASKS`); the table is written once to the system's temporary folder
+  (:data:`SCAN_TABLE`), which files kept with ``--keep`` refer to.
 
 Each variant is written as a task file and read back with `load_task`, so it passes the
 same validation as the originals (start and goal resting, robot contacts on the surface).
@@ -34,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -106,20 +108,28 @@ def _grid8(data):
 
 
 #: The plane-z = 0 tasks whose start and goal rest on the table by themselves, so that
-#: settling them on the scanned table keeps the task (blob_pivot and cylinder_rim_roll
-#: hold theirs on an edge or a rim with the robot: settled, they would topple).
-SCAN_TASKS = ("box_push", "box_pivot", "ltool_rotate", "sphere_roll")
-#: The scanned table of the ``scan`` variant, written once per machine (the same bytes).
-SCAN_TABLE = Path(tempfile.gettempdir()) / "stocs_pin_scanned_table_61_0.obj"
+#: settling them on the scanned table keeps the task. Left out: blob_pivot and
+#: cylinder_rim_roll hold theirs on an edge or a rim with the robot (settled, they would
+#: topple), and sphere_roll's faceted cloud turns by 0.04 and 0.07 rad onto a facet, which
+#: breaks the rolling relation between its start and goal.
+SCAN_TASKS = ("box_push", "box_pivot", "ltool_rotate")
+#: The scanned table of the ``scan`` variant: the generator's arguments, and the file it is
+#: written to once per machine (named by them: the same bytes for the same arguments).
+SCAN_TABLE_ARGS = dict(noise=2e-4, waviness=5e-4, resolution=61, seed=0)
+SCAN_TABLE = Path(tempfile.gettempdir()) / ("stocs_pin_scanned_table_" + "_".join(
+    f"{k}{v:g}" for k, v in SCAN_TABLE_ARGS.items()) + ".obj")
 
 
 def _scan(data):
     if data.get("name") not in SCAN_TASKS:
         return None
     if not SCAN_TABLE.is_file():
-        partial = SCAN_TABLE.with_suffix(".partial.obj")
-        save_obj(scanned_table(2e-4, 5e-4, resolution=61, seed=0), partial)
-        partial.replace(SCAN_TABLE)  # atomic: a parallel run never reads half a file
+        # A private temporary name, then an atomic rename: parallel runs never read or
+        # truncate one another's half-written file.
+        fd, partial = tempfile.mkstemp(suffix=".obj", dir=SCAN_TABLE.parent)
+        os.close(fd)
+        save_obj(scanned_table(**SCAN_TABLE_ARGS), partial)
+        os.replace(partial, SCAN_TABLE)
     data["environment"] = [{"type": "mesh", "mesh": str(SCAN_TABLE), "resolution": 0.005}]
     for pose in (data["start"], data["goal"]):
         pose["settle"] = True
