@@ -318,20 +318,19 @@ def settled_placement(
     rests on points that hold the centre.
 
     First the cloud's lowest point is brought to the surface along gravity (``down`` its
-    direction; exact on a level support, so on a steep one the object may stay out of
-    reach and the function raises). Then each round solves one LP in the drop ``s`` and the
-    tilt ``w`` (perpendicular to gravity, about the centre of mass ``c``): maximise ``s``
-    subject to the linearised gaps
-    ``phi_i + n_i . (s down + w x (p_i - c)) >= 0`` of the points within
-    :data:`SETTLE_BAND`, each move bounded by :data:`SETTLE_STEP` (a round whose drop
-    reaches its bound falls without turning: its tilt is not determined). Its optimum lowers the
-    centre of mass as far as the contacts allow. Its multipliers are normal forces at the
-    points it rests on (generically three) that carry the weight's component along gravity
-    with no moment about the horizontal axes; on a level support their hull therefore holds
-    the centre. Where the normals lean, the horizontal remainder of those forces is left to
-    friction, which is not checked here. Rounds stop when no point moves by more than
-    ``tolerance``; a last shift along gravity makes the lowest point touch exactly (exact
-    distances).
+    direction; exact on a level support, so on a steep one the object may stay out of reach
+    and the function raises). Then each round solves one LP in the drop ``s`` and the tilt
+    ``w`` (perpendicular to gravity, about the centre of mass ``c``): maximise ``s`` subject
+    to the linearised gaps ``phi_i + n_i . (s down + w x (p_i - c)) >= 0`` of the points
+    within :data:`SETTLE_BAND`, each move bounded by :data:`SETTLE_STEP` (a round whose drop
+    reaches its bound falls without turning: its tilt is not determined). Its optimum lowers
+    the centre of mass as far as the contacts allow. Its multipliers are normal forces at
+    the points it rests on (generically three) that carry the weight's component along
+    gravity with no moment about the horizontal axes; on a level support their hull
+    therefore holds the centre. Where the normals lean, the horizontal remainder of those
+    forces is left to friction, which is not checked here. Rounds stop when no point moves
+    by more than ``tolerance``; a last shift along gravity makes the lowest point touch
+    exactly (exact distances).
 
     Args:
         environment: the environment's signed distance.

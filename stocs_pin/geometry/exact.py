@@ -70,11 +70,12 @@ FACE_BLEND = 1e-5
 SMOOTH_EDGE_ANGLE = 0.05
 
 
-def pseudo_normals(vertices: np.ndarray, faces: np.ndarray):
+def pseudo_normals(vertices: np.ndarray, faces: np.ndarray, angles: np.ndarray | None = None):
     """Face normals (m, 3), edge pseudo-normals per face edge (m, 3, 3) and angle-weighted
     vertex pseudo-normals (n, 3), all unit (zero for degenerate features); and, per face
     edge, the normal of the face across it (m, 3, 3; the face's own on a boundary edge)
-    and whether that edge is convex (m, 3).
+    and whether that edge is convex (m, 3). ``angles``: the corners' interior angles
+    (:func:`corner_angles`), if the caller has them.
 
     Edge ``e`` of face ``f`` runs from corner ``e`` to corner ``e + 1``; its pseudo-normal
     is the sum of the normals of the faces sharing it.
@@ -84,7 +85,7 @@ def pseudo_normals(vertices: np.ndarray, faces: np.ndarray):
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     normal = _unit(normal)
     # Angle-weighted vertex normals.
-    angles = corner_angles(tri)
+    angles = corner_angles(tri) if angles is None else np.asarray(angles, dtype=np.float64)
     vertex = np.zeros_like(v)
     np.add.at(vertex, f.ravel(), (angles[:, :, None] * normal[:, None, :]).reshape(-1, 3))
     vertex = _unit(vertex)
@@ -205,10 +206,11 @@ class MeshDistance:
         self.bvh.addVertices(v)
         self.bvh.addTriangles(f)
         self.bvh.endModel()
-        (self.face_normals, self.edge_normals, self.vertex_normals, self.across_normals,
-         self.convex_edges) = pseudo_normals(v, f)
         tri = v[f]
-        self.corner_normals = smooth_corner_normals(v, f, self.face_normals, corner_angles(tri), crease)
+        angles = corner_angles(tri)
+        (self.face_normals, self.edge_normals, self.vertex_normals, self.across_normals,
+         self.convex_edges) = pseudo_normals(v, f, angles)
+        self.corner_normals = smooth_corner_normals(v, f, self.face_normals, angles, crease)
         # Creases: edges whose faces meet at more than ``crease``; only convex ones are rounded.
         self.rounded_edges = self.convex_edges & (
             np.einsum("fj,fej->fe", self.face_normals, self.across_normals) < np.cos(crease))
