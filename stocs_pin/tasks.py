@@ -297,6 +297,8 @@ def rest_placement(
 SETTLE_STEP = (2e-3, 0.02)
 #: Cloud points whose gap is below this (m) enter the settling LP: what one round can close.
 SETTLE_BAND = 5e-3
+#: Lowering steps (of the smallest gap each) before the object is declared over no support.
+SETTLE_TRACE_STEPS = 200
 
 
 def settled_placement(
@@ -317,9 +319,10 @@ def settled_placement(
     (turned about horizontal axes only, the centre's horizontal position kept) until it
     rests on points that hold the centre.
 
-    First the cloud's lowest point is brought to the surface along gravity (``down`` its
-    direction; exact on a level support, so on a steep one the object may stay out of reach
-    and the function raises). Then each round solves one LP in the drop ``s`` and the tilt
+    First the object is lowered along gravity (``down`` its direction) by steps of its
+    smallest gap, which never penetrate, until a point is within half of
+    :data:`SETTLE_BAND` (at most :data:`SETTLE_TRACE_STEPS` steps: beside a wall the gap
+    is the wall's, and the steps go on down to the floor). Then each round solves one LP in the drop ``s`` and the tilt
     ``w`` (perpendicular to gravity, about the centre of mass ``c``): maximise ``s`` subject
     to the linearised gaps ``phi_i + n_i . (s down + w x (p_i - c)) >= 0`` of the points
     within :data:`SETTLE_BAND`, each move bounded by :data:`SETTLE_STEP` (a round whose drop
@@ -367,8 +370,16 @@ def settled_placement(
         world = pts @ R.T + x
         return world, environment.distance(world)
 
-    world, phi = gaps(R, x)
-    x = x + float(np.min(phi)) * down  # the lowest point touches (exact on a level support)
+    # Lowered by sphere tracing: a step of the smallest gap never penetrates, and the steps
+    # shrink only as a support below comes within reach (one step on a level support).
+    for _ in range(SETTLE_TRACE_STEPS):
+        lowest = float(np.min(gaps(R, x)[1]))
+        if lowest < 0.5 * SETTLE_BAND:
+            break
+        x = x + lowest * down
+    else:
+        raise ValueError(f"no support below within {SETTLE_TRACE_STEPS} steps of lowering "
+                         f"(lowest gap {lowest:.3g} m)")
     moved = np.inf
     for _ in range(int(max_rounds)):
         world, phi = gaps(R, x)

@@ -254,9 +254,18 @@ def test_settled_placement_rests_on_points_that_hold_the_centre():
     assert outside < 0.05 * 0.03
 
 
+def test_settled_placement_lowers_past_a_wall_to_the_floor():
+    """Beside a wall the smallest gap is the wall's: the lowering goes on in such steps down
+    to the floor, and the cube ends there level, neither turned nor moved sideways."""
+    env = Union([HalfSpace((0, 0, 1), 0.0), HalfSpace((0, -1, 0), -0.53)])  # wall at y = 0.53
+    out = settled_placement(env, _box_cloud(), pin.SE3(np.eye(3), np.array([0.5, 0.5, 0.2])), np.zeros(3))
+    np.testing.assert_allclose(out.translation, [0.5, 0.5, 0.025], atol=1e-9)
+    np.testing.assert_allclose(out.rotation, np.eye(3), atol=1e-12)
+
+
 def test_settle_key_replaces_the_pose_and_is_validated(tmp_path):
     """On a table tilted by 0.03 rad both poses, set down level, lie on it after loading; a
-    pose that cannot be settled (5 cm above a 50 deg slope) is refused naming the key."""
+    pose that cannot be settled (over nothing, beside a ball) is refused naming the key."""
     data = base_task()
     normal = [0.0, np.sin(0.03), np.cos(0.03)]
     data["environment"] = [{"type": "plane", "normal": normal, "offset": 0.0}]
@@ -267,8 +276,9 @@ def test_settle_key_replaces_the_pose_and_is_validated(tmp_path):
     for pose in (task.problem.start, task.problem.goal):
         np.testing.assert_allclose(pose.rotation[:, 2], normal, atol=1e-9)
         assert clearance(task.problem.environment, task.points, pose) == pytest.approx(0.0, abs=1e-9)
-    data["environment"] = [{"type": "plane", "normal": [np.sin(0.87), 0.0, np.cos(0.87)], "offset": -0.3}]
-    with pytest.raises(TaskError, match=re.escape("[start] settle = true, but the pose cannot be settled")):
+    data["environment"] = [{"type": "sphere", "center": [0.3, 0.5, 0.0], "radius": 0.05}]
+    with pytest.raises(TaskError, match=re.escape("[start] settle = true, but the pose cannot be settled: "
+                                                  "no support below")):
         load_task(write(tmp_path, data, "steep.toml"))
     data["goal"]["settle"] = 1
     with pytest.raises(TaskError, match=re.escape("[goal] settle must be true or false")):
