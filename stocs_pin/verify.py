@@ -65,7 +65,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 import pinocchio as pin
 
-from .geometry.sdf import exact_by_part, exact_deepest
+from .geometry.sdf import exact_by_part, exact_deepest_per_pose
 from .problem import TrajectoryProblem
 
 __all__ = [
@@ -664,15 +664,11 @@ def check(problem: TrajectoryProblem, result, cloud: np.ndarray, options=None, *
 
     # Whole-cloud penetration, brute force in chunks of points (no loop over single points);
     # at a step the grid puts into the environment, its deepest points' exact distances
-    # decide (exact_deepest: the grid underestimates near concave edges).
+    # decide (exact_deepest_per_pose: the grid underestimates near concave edges).
     deepest = np.full(T, np.inf)
     for s in range(0, len(cloud), chunk):
         pts = np.einsum("tij,nj->tni", R, cloud[s : s + chunk]) + x[:, None, :]
-        phi = env.distance(pts.reshape(-1, 3)).reshape(T, -1)
-        lowest = phi.min(axis=1)
-        for t in np.flatnonzero(lowest < 0.0):  # a loop over steps
-            lowest[t] = exact_deepest(env, pts[t], phi[t])[0]
-        deepest = np.minimum(deepest, lowest)  # np.minimum propagates NaN
+        deepest = np.minimum(deepest, exact_deepest_per_pose(env, pts))  # np.minimum propagates NaN
     depth = np.maximum(0.0, -deepest)
     depth[np.isnan(deepest)] = np.nan
     where["penetration"] = f"step {_argworst(depth)}"

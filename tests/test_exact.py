@@ -62,6 +62,28 @@ def test_exact_where_the_grid_underestimates_a_concave_edge(wall):
     np.testing.assert_allclose(grad[on_floor], [[0, 0, 1]] * on_floor.sum(), atol=1e-9)
 
 
+def test_exact_deepest_per_pose_is_exact_deepest_at_each_pose():
+    """The grouped call gives, pose by pose, exactly what exact_deepest gives: a pose the
+    grid puts inside but that only touches, one that penetrates, one clear of everything,
+    and one with a NaN point."""
+    from stocs_pin.geometry.sdf import exact_deepest, exact_deepest_per_pose
+
+    mesh = shapes.corner(0.7, 0.6)
+    grid = GridSDF.from_mesh(mesh, 0.008, use_cache=False).attach_mesh(mesh.vertices, mesh.faces)
+    g = np.linspace(-0.025, 0.025, 11)
+    cube = np.array(np.meshgrid(g, g, g, indexing="ij")).reshape(3, -1).T
+    cube = cube[np.abs(cube).max(axis=1) >= 0.025 - 1e-12]
+    at_goal = cube + [0.675, 0.575, 0.025]
+    with_nan = at_goal.copy()
+    with_nan[3] = np.nan
+    poses = np.stack([at_goal, at_goal + [0.0, 0.002, 0.0], at_goal + [-0.01, -0.01, 0.01], with_nan])
+    with np.errstate(invalid="ignore"):  # the grid's cell index of a NaN point
+        grouped = exact_deepest_per_pose(grid, poses)
+        one_by_one = [exact_deepest(grid, w)[0] for w in poses]
+    np.testing.assert_array_equal(grouped, one_by_one)  # NaN at the same place
+    assert np.isnan(grouped[3]) and grouped[1] == pytest.approx(-0.002, abs=1e-9)
+
+
 def test_exact_deepest_judges_what_the_grid_puts_inside_with_exact_distances():
     """The cube of box_corner at its goal, both side faces on the walls, over an 8 mm grid:
     the grid puts its corner points 2.6 mm into the environment, the exact distances 0;

@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from stocs_pin.geometry.sdf import exact_deepest
+from stocs_pin.geometry.sdf import exact_deepest_per_pose
 from stocs_pin.stocs import solve, stocs_options_for
 from stocs_pin.verify import check_task
 
@@ -29,12 +29,11 @@ from stocs_pin.verify import check_task
 def cloud_penetration_per_step(task, result) -> np.ndarray:
     """Deepest penetration of the solver's cloud (the task's and the result's refined
     points) at each planned pose, m: the grid as broad phase, exact distances where it says
-    a point is inside (``exact_deepest``, as ``verify``)."""
+    a point is inside (``exact_deepest_per_pose``, as ``verify``)."""
     R = np.array([p.rotation for p in result.poses])
     x = np.array([p.translation for p in result.poses])
     world = np.einsum("tij,nj->tni", R, result.solver_cloud(task.points)) + x[:, None]
-    lowest = np.array([exact_deepest(task.problem.environment, w)[0] for w in world])  # per step
-    return np.maximum(0.0, -lowest)
+    return np.maximum(0.0, -exact_deepest_per_pose(task.problem.environment, world))
 
 
 def run(name: str, task, options) -> bool:

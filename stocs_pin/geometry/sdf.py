@@ -38,6 +38,7 @@ __all__ = [
     "as_points",
     "exact_by_part",
     "exact_deepest",
+    "exact_deepest_per_pose",
     "exact_minima",
 ]
 
@@ -92,6 +93,30 @@ def exact_deepest(environment, world: np.ndarray, phi: np.ndarray | None = None,
     if index[0] < 0:  # the exact distances were NaN
         return np.nan, int(below[0])
     return float(value[0]), int(below[index[0]])
+
+
+def exact_deepest_per_pose(environment, world: np.ndarray, phi: np.ndarray | None = None,
+                           count: int = EXACT_DEEPEST_COUNT) -> np.ndarray:
+    """:func:`exact_deepest`'s value for each of T poses of the same points at once:
+    ``world`` (T, n, 3), ``phi`` its broad-phase distances (T, n) if known. Returns (T,):
+    per pose the broad phase's minimum, exact where it puts points inside (one grouped
+    :func:`exact_minima` call over the poses, not a loop); NaN where any distance is NaN,
+    inf for no points."""
+    world = np.asarray(world, dtype=np.float64)
+    if world.ndim != 3 or world.shape[2] != 3:
+        raise ValueError(f"world must have shape (T, n, 3), got {world.shape}")
+    T, n = world.shape[:2]
+    phi = (environment.distance(world.reshape(-1, 3)) if phi is None else np.asarray(phi, dtype=np.float64)).reshape(T, n)
+    lowest = phi.min(axis=1, initial=np.inf)  # NaN propagates
+    below = (phi < 0.0) & ~np.isnan(lowest)[:, None]
+    if below.any():
+        step, point = np.nonzero(below)
+        poses = np.unique(step)
+        values, rows = exact_minima(environment, world[step, point], phi[step, point],
+                                    np.searchsorted(poses, step), len(poses), count)
+        # Exact distances that came out NaN make that pose's value NaN (rows -1).
+        lowest[poses] = np.where(rows >= 0, values, np.nan)
+    return lowest
 
 
 def exact_minima(environment, world: np.ndarray, phi: np.ndarray, group: np.ndarray, n_groups: int,
