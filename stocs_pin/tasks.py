@@ -297,8 +297,34 @@ def rest_placement(
 SETTLE_STEP = (2e-3, 0.02)
 #: Cloud points whose gap is below this (m) enter the settling LP: what one round can close.
 SETTLE_BAND = 5e-3
-#: Lowering steps (of the smallest gap each) before the object is declared over no support.
-SETTLE_TRACE_STEPS = 200
+#: How far below the object a support is looked for, m.
+SETTLE_REACH = 1.0
+#: Sphere-tracing steps per ray (a ray 1 mm beside a wall advances by 1 mm a step).
+SETTLE_TRACE_STEPS = 2000
+
+
+def _clearance_along(environment: SignedDistanceField, world: np.ndarray, down: np.ndarray,
+                     hit: float = 1e-7) -> float:
+    """How far the points ``world`` (n, 3) can move along the unit ``down`` before one
+    meets the environment, m (inf: none within :data:`SETTLE_REACH`). Sphere tracing, all
+    rays at once: each advances by its own gap (at least ``hit``), and a ray stops once it
+    has gone farther than the nearest hit so far, since it cannot meet the surface first.
+    Exact for exact fields; on a baked grid as accurate as its distances."""
+    t = np.zeros(len(world))
+    active = np.ones(len(world), dtype=bool)
+    best = np.inf
+    for _ in range(SETTLE_TRACE_STEPS):  # steps of all rays at once, not a loop over points
+        rows = np.flatnonzero(active)
+        phi = environment.distance(world[rows] + t[rows, None] * down)
+        met = phi <= hit
+        if met.any():
+            best = min(best, float(t[rows[met]].min()))
+        t[rows] += np.maximum(phi, hit)
+        active[rows[met]] = False
+        active &= t < min(best, SETTLE_REACH)
+        if not active.any():
+            return best if best <= SETTLE_REACH else np.inf
+    return best if best <= SETTLE_REACH else np.inf
 
 
 def settled_placement(
@@ -319,21 +345,21 @@ def settled_placement(
     (turned about horizontal axes only, the centre's horizontal position kept) until it
     rests on points that hold the centre.
 
-    First the object is lowered along gravity (``down`` its direction) by steps of its
-    smallest gap, which never penetrate, until a point is within half of
-    :data:`SETTLE_BAND` (at most :data:`SETTLE_TRACE_STEPS` steps: beside a wall the gap
-    is the wall's, and the steps go on down to the floor). Then each round solves one LP in the drop ``s`` and the tilt
-    ``w`` (perpendicular to gravity, about the centre of mass ``c``): maximise ``s`` subject
-    to the linearised gaps ``phi_i + n_i . (s down + w x (p_i - c)) >= 0`` of the points
-    within :data:`SETTLE_BAND`, each move bounded by :data:`SETTLE_STEP` (a round whose drop
-    reaches its bound falls without turning: its tilt is not determined). Its optimum lowers
-    the centre of mass as far as the contacts allow. Its multipliers are normal forces at
-    the points it rests on (generically three) that carry the weight's component along
-    gravity with no moment about the horizontal axes; on a level support their hull
-    therefore holds the centre. Where the normals lean, the horizontal remainder of those
-    forces is left to friction, which is not checked here. Rounds stop when no point moves
-    by more than ``tolerance``; a last shift along gravity makes the lowest point touch
-    exactly (exact distances).
+    First the object is lifted out if it penetrates, and lowered along gravity (``down`` its
+    direction) by its clearance: how far it can move before a point meets the environment
+    (sphere tracing along each point's ray, so a wall beside it does not stop it; a support
+    within :data:`SETTLE_REACH`). Then each round solves one LP in the drop ``s`` and the
+    tilt ``w`` (perpendicular to gravity, about the centre of mass ``c``): maximise ``s``
+    subject to the linearised gaps ``phi_i + n_i . (s down + w x (p_i - c)) >= 0`` of the
+    points within :data:`SETTLE_BAND`, each move bounded by :data:`SETTLE_STEP` (a round
+    whose drop reaches its bound falls without turning: its tilt is not determined). Its
+    optimum lowers the centre of mass as far as the contacts allow. Its multipliers are
+    normal forces at the points it rests on (generically three) that carry the weight's
+    component along gravity with no moment about the horizontal axes; on a level support
+    their hull therefore holds the centre. Where the normals lean, the horizontal remainder
+    of those forces is left to friction, which is not checked here. Rounds stop when no
+    point moves by more than ``tolerance``; a last shift along gravity makes the lowest
+    point touch exactly (exact distances).
 
     Args:
         environment: the environment's signed distance.
@@ -370,16 +396,15 @@ def settled_placement(
         world = pts @ R.T + x
         return world, environment.distance(world)
 
-    # Lowered by sphere tracing: a step of the smallest gap never penetrates, and the steps
-    # shrink only as a support below comes within reach (one step on a level support).
-    for _ in range(SETTLE_TRACE_STEPS):
-        lowest = float(np.min(gaps(R, x)[1]))
-        if lowest < 0.5 * SETTLE_BAND:
-            break
-        x = x + lowest * down
-    else:
-        raise ValueError(f"no support below within {SETTLE_TRACE_STEPS} steps of lowering "
-                         f"(lowest gap {lowest:.3g} m)")
+    # A penetrating start is lifted by its depth; then the object is lowered by its
+    # clearance along gravity (sphere tracing along each point's ray).
+    world, phi = gaps(R, x)
+    if np.min(phi) < 0.0:
+        x = x + float(np.min(phi)) * down
+    clearance = _clearance_along(environment, pts @ R.T + x, down)
+    if not np.isfinite(clearance):
+        raise ValueError(f"no support below within {SETTLE_REACH:g} m along gravity")
+    x = x + clearance * down
     moved = np.inf
     for _ in range(int(max_rounds)):
         world, phi = gaps(R, x)

@@ -82,6 +82,12 @@ def test_exact_deepest_per_pose_is_exact_deepest_at_each_pose():
         one_by_one = [exact_deepest(grid, w)[0] for w in poses]
     np.testing.assert_array_equal(grouped, one_by_one)  # NaN at the same place
     assert np.isnan(grouped[3]) and grouped[1] == pytest.approx(-0.002, abs=1e-9)
+    with np.errstate(invalid="ignore"):
+        phi = grid.distance(poses.reshape(-1, 3)).reshape(len(poses), -1)
+        np.testing.assert_array_equal(exact_deepest_per_pose(grid, poses, phi), grouped)
+    with pytest.raises(ValueError, match="phi must have shape"):
+        exact_deepest_per_pose(grid, poses, phi.T)
+    assert exact_deepest_per_pose(grid, np.zeros((2, 0, 3))).tolist() == [np.inf, np.inf]
 
 
 def test_exact_deepest_judges_what_the_grid_puts_inside_with_exact_distances():

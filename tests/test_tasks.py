@@ -254,12 +254,23 @@ def test_settled_placement_rests_on_points_that_hold_the_centre():
     assert outside < 0.05 * 0.03
 
 
-def test_settled_placement_lowers_past_a_wall_to_the_floor():
-    """Beside a wall the smallest gap is the wall's: the lowering goes on in such steps down
-    to the floor, and the cube ends there level, neither turned nor moved sideways."""
-    env = Union([HalfSpace((0, 0, 1), 0.0), HalfSpace((0, -1, 0), -0.53)])  # wall at y = 0.53
+@pytest.mark.parametrize("wall_gap", [0.001, 0.005])
+def test_settled_placement_lowers_past_a_wall_to_the_floor(wall_gap):
+    """Beside a wall the smallest gap is the wall's, which lowering does not close: the
+    cube goes on down 0.175 m to the floor and ends there level, neither turned nor moved
+    sideways."""
+    env = Union([HalfSpace((0, 0, 1), 0.0), HalfSpace((0, -1, 0), -(0.525 + wall_gap))])
     out = settled_placement(env, _box_cloud(), pin.SE3(np.eye(3), np.array([0.5, 0.5, 0.2])), np.zeros(3))
     np.testing.assert_allclose(out.translation, [0.5, 0.5, 0.025], atol=1e-9)
+    np.testing.assert_allclose(out.rotation, np.eye(3), atol=1e-12)
+
+
+@pytest.mark.parametrize("depth", [0.001, 0.005, 0.025])
+def test_settled_placement_lifts_a_penetrating_start(depth):
+    """Set down inside the table (up to its centre on the top), the cube comes out onto it."""
+    out = settled_placement(HalfSpace(), _box_cloud(), pin.SE3(np.eye(3), np.array([0.0, 0.0, 0.025 - depth])),
+                            np.zeros(3))
+    np.testing.assert_allclose(out.translation, [0.0, 0.0, 0.025], atol=1e-9)
     np.testing.assert_allclose(out.rotation, np.eye(3), atol=1e-12)
 
 
@@ -278,7 +289,7 @@ def test_settle_key_replaces_the_pose_and_is_validated(tmp_path):
         assert clearance(task.problem.environment, task.points, pose) == pytest.approx(0.0, abs=1e-9)
     data["environment"] = [{"type": "sphere", "center": [0.3, 0.5, 0.0], "radius": 0.05}]
     with pytest.raises(TaskError, match=re.escape("[start] settle = true, but the pose cannot be settled: "
-                                                  "no support below")):
+                                                  "no support below within")):
         load_task(write(tmp_path, data, "steep.toml"))
     data["goal"]["settle"] = 1
     with pytest.raises(TaskError, match=re.escape("[goal] settle must be true or false")):

@@ -101,12 +101,19 @@ def exact_deepest_per_pose(environment, world: np.ndarray, phi: np.ndarray | Non
     ``world`` (T, n, 3), ``phi`` its broad-phase distances (T, n) if known. Returns (T,):
     per pose the broad phase's minimum, exact where it puts points inside (one grouped
     :func:`exact_minima` call over the poses, not a loop); NaN where any distance is NaN,
-    inf for no points."""
+    inf for no points. The same values as a loop of :func:`exact_deepest` (a field whose
+    arithmetic depends on the batch, a half-space's BLAS product, may differ in the last
+    bit)."""
     world = np.asarray(world, dtype=np.float64)
     if world.ndim != 3 or world.shape[2] != 3:
         raise ValueError(f"world must have shape (T, n, 3), got {world.shape}")
     T, n = world.shape[:2]
-    phi = (environment.distance(world.reshape(-1, 3)) if phi is None else np.asarray(phi, dtype=np.float64)).reshape(T, n)
+    if phi is None:
+        phi = environment.distance(world.reshape(-1, 3)).reshape(T, n)
+    else:
+        phi = np.asarray(phi, dtype=np.float64)
+        if phi.shape != (T, n):
+            raise ValueError(f"phi must have shape {(T, n)} (one distance per pose and point), got {phi.shape}")
     lowest = phi.min(axis=1, initial=np.inf)  # NaN propagates
     below = (phi < 0.0) & ~np.isnan(lowest)[:, None]
     if below.any():
