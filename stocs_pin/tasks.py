@@ -323,7 +323,7 @@ def _clearance_along(environment: SignedDistanceField, world: np.ndarray, down: 
         active[rows[met]] = False
         active &= t < min(best, SETTLE_REACH)
         if not active.any():
-            return best if best <= SETTLE_REACH else np.inf
+            break
     return best if best <= SETTLE_REACH else np.inf
 
 
