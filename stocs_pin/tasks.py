@@ -1003,12 +1003,14 @@ def load_task(path: str | os.PathLike, *, cache_dir: str | os.PathLike | None = 
 
     bounds = _read_bounds(section("bounds", _BOUNDS_KEYS))
     oracle = _read_oracle(section("oracle", _ORACLE_KEYS))
-    start = section("start", _POSE_KEYS).placement()
-    goal = section("goal", _POSE_KEYS).placement()
-    settle = {key: section(key, _POSE_KEYS).boolean("settle", False) for key in ("start", "goal")}
-    robot = _read_robot(section("robot", _ROBOT_KEYS)) if "robot" in data else None
-    force_limit = (_read_force_limit(section("robot", _ROBOT_KEYS), n_steps, bounds)
-                   if "robot" in data else None)
+    pose_readers = {key: section(key, _POSE_KEYS) for key in ("start", "goal")}
+    poses = {key: reader.placement() for key, reader in pose_readers.items()}
+    settle = {key: reader.boolean("settle", False) for key, reader in pose_readers.items()}
+    robot = force_limit = None
+    if "robot" in data:
+        robot_reader = section("robot", _ROBOT_KEYS)
+        robot = _read_robot(robot_reader)
+        force_limit = _read_force_limit(robot_reader, n_steps, bounds)
     arm = _read_arm(section("arm", _ARM_KEYS)) if "arm" in data else None
     if arm is not None and robot is None:
         top.fail("[arm] needs a [robot] contact patch to map")
@@ -1021,7 +1023,6 @@ def load_task(path: str | os.PathLike, *, cache_dir: str | os.PathLike | None = 
     parts = _read_environment(label, data["environment"], base, cache_dir)
     environment = parts[0].sdf if len(parts) == 1 else Union([p.sdf for p in parts])
 
-    poses = {"start": start, "goal": goal}
     for key in (k for k, wanted in settle.items() if wanted):
         try:
             poses[key] = settled_placement(environment, points, poses[key], body.com, gravity)

@@ -62,8 +62,8 @@ def _touching(part, environment, world: np.ndarray, coarse: np.ndarray, threshol
         start, chunk = start + chunk, 2 * chunk
         if enough is not None and start < len(candidates) and enough(np.concatenate(found)):
             break
-    if not found:
-        return candidates, np.zeros((0, 3)), True
+    if not found:  # no candidates at all
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 3)), True
     return np.concatenate(found), np.vstack(normals), start >= len(candidates)
 
 

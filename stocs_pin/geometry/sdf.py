@@ -75,24 +75,17 @@ def exact_deepest(environment, world: np.ndarray, phi: np.ndarray | None = None,
     m, and the index of its point, exact where the broad phase says they penetrate
     (:func:`exact_minima` over the points that ``environment.distance``, or the given
     ``phi``, puts below zero); the broad phase's minimum if none is (NaN if any distance is
-    NaN). Why: the trilinear grid underestimates the distance near concave edges by up to
-    a quarter cell (an 8 mm grid: a cube resting in a corner "penetrated" 2.5 mm, and the
-    loop stalled on it). A point the grid puts outside is not looked at: where the grid
-    overestimates (convex edges), this is as blind as the grid."""
+    NaN, with the first NaN point's index; ``(inf, -1)`` for no points). Why: the trilinear
+    grid underestimates the distance near concave edges by up to a quarter cell (an 8 mm
+    grid: a cube resting in a corner "penetrated" 2.5 mm, and the loop stalled on it). A
+    point the grid puts outside is not looked at: where the grid overestimates (convex
+    edges), this is as blind as the grid. The one-pose case of
+    :func:`exact_deepest_per_pose`."""
     world = as_points(world, "world")
-    phi = environment.distance(world) if phi is None else np.asarray(phi, dtype=np.float64)
-    if not len(phi):
-        return np.inf, -1
-    if np.isnan(phi).any():
-        return np.nan, int(np.flatnonzero(np.isnan(phi))[0])
-    below = np.flatnonzero(phi < 0.0)
-    if not len(below):
-        i = int(np.argmin(phi))
-        return float(phi[i]), i
-    value, index = exact_minima(environment, world[below], phi[below], np.zeros(len(below), np.int64), 1, count)
-    if index[0] < 0:  # the exact distances were NaN
-        return np.nan, int(below[0])
-    return float(value[0]), int(below[index[0]])
+    if phi is not None:
+        phi = np.asarray(phi, dtype=np.float64).reshape(1, -1)
+    values, index = _exact_deepest_batch(environment, world[None], phi, count)
+    return float(values[0]), int(index[0])
 
 
 def exact_deepest_per_pose(environment, world: np.ndarray, phi: np.ndarray | None = None,
@@ -101,12 +94,18 @@ def exact_deepest_per_pose(environment, world: np.ndarray, phi: np.ndarray | Non
     ``world`` (T, n, 3), ``phi`` its broad-phase distances (T, n) if known. Returns (T,):
     per pose the broad phase's minimum, exact where it puts points inside (one grouped
     :func:`exact_minima` call over the poses, not a loop); NaN where any distance is NaN,
-    inf for no points. The same values as a loop of :func:`exact_deepest` (a field whose
-    arithmetic depends on the batch, a half-space's BLAS product, may differ in the last
-    bit)."""
+    inf for no points."""
     world = np.asarray(world, dtype=np.float64)
     if world.ndim != 3 or world.shape[2] != 3:
         raise ValueError(f"world must have shape (T, n, 3), got {world.shape}")
+    return _exact_deepest_batch(environment, world, phi, count)[0]
+
+
+def _exact_deepest_batch(environment, world: np.ndarray, phi: np.ndarray | None,
+                         count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per pose of ``world`` (T, n, 3): ``(values (T,), index (T,))``, the exact deepest
+    distance and its point as :func:`exact_deepest` defines them, one grouped
+    :func:`exact_minima` call over all poses."""
     T, n = world.shape[:2]
     if phi is None:
         phi = environment.distance(world.reshape(-1, 3)).reshape(T, n)
@@ -114,16 +113,23 @@ def exact_deepest_per_pose(environment, world: np.ndarray, phi: np.ndarray | Non
         phi = np.asarray(phi, dtype=np.float64)
         if phi.shape != (T, n):
             raise ValueError(f"phi must have shape {(T, n)} (one distance per pose and point), got {phi.shape}")
-    lowest = phi.min(axis=1, initial=np.inf)  # NaN propagates
+    if n == 0:
+        return np.full(T, np.inf), np.full(T, -1, dtype=np.int64)
+    nan = np.isnan(phi)
+    index = np.where(nan.any(axis=1), np.argmax(nan, axis=1), np.argmin(np.where(nan, np.inf, phi), axis=1))
+    lowest = phi.min(axis=1)  # NaN propagates
     below = (phi < 0.0) & ~np.isnan(lowest)[:, None]
     if below.any():
         step, point = np.nonzero(below)
         poses = np.unique(step)
         values, rows = exact_minima(environment, world[step, point], phi[step, point],
                                     np.searchsorted(poses, step), len(poses), count)
-        # Exact distances that came out NaN make that pose's value NaN (rows -1).
+        # Exact distances that came out NaN make that pose's value NaN (rows -1), its index
+        # the first of the points judged.
+        first = point[np.searchsorted(step, poses)]
         lowest[poses] = np.where(rows >= 0, values, np.nan)
-    return lowest
+        index[poses] = np.where(rows >= 0, point[np.maximum(rows, 0)], first)
+    return lowest, index
 
 
 def exact_minima(environment, world: np.ndarray, phi: np.ndarray, group: np.ndarray, n_groups: int,
