@@ -91,6 +91,16 @@ def test_task_variants_round_trip_every_builtin_file_and_change_one_thing(load_t
     assert load_task(path).problem.goal.translation == pytest.approx(start + 0.6 * (goal - start))
     with open(files["box_pivot"], "rb") as stream:
         assert tool.VARIANTS["short"](tomllib.load(stream)) is None
+    # The seed variants change the cloud's sampling seed only, and the cloud with it.
+    reseeded = tool.VARIANTS["seed2"](tomllib.loads(tool.to_toml(original)))
+    assert reseeded["object"]["seed"] == original["object"].get("seed", 0) + 2
+    path = tmp_path / "box_push__seed2.toml"
+    path.write_text(tool.to_toml(reseeded))
+    other, same = load_task(path), load_task(files["box_push"])
+    assert other.points.shape == same.points.shape and not np.allclose(other.points, same.points)
+    del reseeded["object"]["seed"]
+    assert reseeded == {**original, "object": {k: v for k, v in original["object"].items() if k != "seed"}}
+    assert tool.VARIANTS["seed1"]({"object": {"points": "cloud.npy"}}) is None
 
 
 def test_yaw_variants_turn_the_whole_scene(load_tool, tmp_path):

@@ -22,7 +22,9 @@ everywhere. The variants:
   every vertex, 0.5 mm waviness; seed 0), with the start and goal settled on it
   (``settle = true``). Only for the tasks whose start and goal rest on their own
   (:data:`SCAN_TASKS`); the table is written once to the system's temporary folder
-  (:data:`SCAN_TABLE`), which files kept with ``--keep`` refer to.
+  (:data:`SCAN_TABLE`), which files kept with ``--keep`` refer to;
+- ``seed1`` / ``seed2``: the object's cloud sampled with the file's seed + 1 / + 2 (mesh
+  objects): the same surface, other points; a plan that holds only for one sample is luck.
 
 Each variant is written as a task file and read back with `load_task`, so it passes the
 same validation as the originals (start and goal resting, robot contacts on the surface).
@@ -216,8 +218,22 @@ def _yaw(degrees: float):
     return turn
 
 
+def _seed(offset: int):
+    """The object's cloud sampled with the file's seed + ``offset``: the same task on another
+    sample of the same surface (mesh objects only)."""
+    def reseed(data):
+        obj = data["object"]
+        if "mesh" not in obj:
+            return None
+        obj["seed"] = int(obj.get("seed", 0)) + offset
+        return data
+
+    return reseed
+
+
 VARIANTS = {"heavy": _heavy, "light": _light, "mu06": _mu06, "steps": _steps, "short": _short,
-            "dense": _dense, "grid8": _grid8, "yaw90": _yaw(90.0), "yaw30": _yaw(30.0), "scan": _scan}
+            "dense": _dense, "grid8": _grid8, "yaw90": _yaw(90.0), "yaw30": _yaw(30.0), "scan": _scan,
+            "seed1": _seed(1), "seed2": _seed(2)}
 
 
 def _toml_value(value) -> str:
