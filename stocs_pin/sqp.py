@@ -378,6 +378,19 @@ class IterationLog:
     qp_time: float
     qp_mode: str = "plain"
     """"plain", or "elastic" when the linearisation was infeasible."""
+    plain_status: str = ""
+    """proxsuite's status of a plain QP tried before an elastic one ("" if none was: the
+    plain one solved, or the elastic one was taken directly)."""
+    plain_time: float = 0.0
+    """Seconds that failed plain QP took (part of ``qp_time``)."""
+    merit_after: float | None = None
+    """l1 merit at the accepted point with this linearisation's frames, as the line search
+    measured it (None if no step was accepted, or the step was handed back shortened)."""
+    merit_refreshed: float | None = None
+    """The same point's l1 merit with the contact frames refreshed there, as the next
+    iteration of the same stage starts (None if the stage returned first). ``merit_refreshed / merit_after`` is how
+    much refreshing the frames changed the problem: 1 on planes, where the frames do not
+    turn (``tools/trace_solve.py``)."""
 
 
 @dataclass
@@ -1028,11 +1041,14 @@ class SQPSolver:
         merits: list[float] = []  # l1 merit before each QP of this stage
         violations: list[float] = []  # largest scaled violation before each QP of this stage
         elastic_run = 0  # consecutive elastic QPs
+        previous = None  # the last QP's log entry, if its step was accepted (and not shortened)
         retry_wait, retry_backoff = 0, 1  # elastic QPs to wait before the next plain attempt
         while True:
             t0 = time.perf_counter()
             mpcc.refresh_frames(ws, it)
             merit0, viol0 = self._violation(mpcc, ws, it, eps)
+            if previous is not None:
+                previous.merit_refreshed = float(merit0)
             run.violation = viol0
             timings.assembly += time.perf_counter() - t0
             if not np.isfinite(merit0):
@@ -1065,8 +1081,11 @@ class SQPSolver:
                 # infeasible (plane_koala: every such retry failed, at 4-5 s each).
                 go_elastic = mpcc.index_penetration(it) > PLAIN_RETRY_DEPTH * mpcc.length_scale
             tried_plain = not go_elastic
+            plain_status, plain_time = "", 0.0
             if tried_plain:
                 results, qp_time, solved = self._solve_qp(qp_layout, sp.diags(weights).tocsc(), A, b, C, l_all, u_all)
+                if not solved:
+                    plain_status, plain_time = str(results.info.status).rsplit(".", 1)[-1], qp_time
                 if solved:
                     retry_backoff = 1
                 elif elastic_run:
@@ -1140,9 +1159,11 @@ class SQPSolver:
             entry = IterationLog(
                 run.used, eps, viol0, merit0, float(np.max(np.abs(d) / mpcc.variable_scale())),
                 alpha if accepted else 0.0, str(qp_status).rsplit(".", 1)[-1],
-                int(results.info.iter), qp_time, qp_mode,
+                int(results.info.iter), qp_time, qp_mode, plain_status, plain_time,
+                float(merit) if accepted and not reason else None,  # a shortened step: not measured
             )
             run.history.append(entry)
+            previous = entry if entry.merit_after is not None else None
             if opts.verbose:
                 log.info("%4d %9.1e %10.3e %10.3e %9.2e %6.3f %8d %7.1f", entry.iteration, eps, merit0,
                          viol0, entry.step_norm, entry.alpha, entry.qp_iterations, 1e3 * qp_time)

@@ -162,3 +162,32 @@ def test_scan_variant_puts_the_resting_tasks_on_a_scanned_table(load_tool):
     for name in ("blob_pivot", "cylinder_rim_roll", "sphere_roll", "box_wall"):
         with open(files[name], "rb") as stream:
             assert tool.VARIANTS["scan"](tomllib.load(stream)) is None, name
+
+
+def test_trace_solve_measures_the_frame_refreshes(load_tool, capsys):
+    """The SQP's log says what refreshing the contact frames does to the merit of each
+    accepted point: nothing on a plane (the frames do not turn: the ratio is exactly 1),
+    and on box_bowl's faceted dish the refreshed frames raise it (the corners' facet normals
+    change under the SQP). The QP kinds account for every QP, and the tool exits 0 on a
+    successful plan, 2 on an unknown task."""
+    from stocs_pin.stocs import solve_task
+    from stocs_pin.tasks import load_builtin
+
+    tool = load_tool("trace_solve")
+    assert tool.main(["box_push"]) == 0
+    out = capsys.readouterr().out
+    assert "box_push: converged, success" in out and "median ratio 1.00" in out
+    for name in ("box_push", "box_bowl"):
+        result = solve_task(load_builtin(name))
+        assert result.success, name
+        qps = [q for it in result.iterations for q in it.qps]
+        assert sum(n for n, _ in tool.qp_kinds(qps).values()) == len(qps)
+        assert sum(t for _, t in tool.qp_kinds(qps).values()) == pytest.approx(sum(q.qp_time for q in qps))
+        ratios = tool.refresh_ratios(qps)
+        assert len(ratios) >= 2, name
+        if name == "box_push":
+            assert np.all(ratios == 1.0)
+        else:
+            assert ratios.max() > tool.JUMP_RATIO
+    assert tool.main(["no_such_task"]) == 2
+    assert "unknown built-in task" in capsys.readouterr().err
