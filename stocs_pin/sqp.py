@@ -385,10 +385,12 @@ class IterationLog:
     """Seconds that failed plain QP took (part of ``qp_time``)."""
     merit_after: float | None = None
     """l1 merit at the accepted point with this linearisation's frames, as the line search
-    measured it (None if no step was accepted, or the step was handed back shortened)."""
+    measured it (None if no step was accepted, or the step was shortened for the caller's
+    ``interrupt``)."""
     merit_refreshed: float | None = None
     """The same point's l1 merit with the contact frames refreshed there, as the next
-    iteration of the same stage starts (None if the stage returned first). ``merit_refreshed / merit_after`` is how
+    iteration of the same stage starts (None if the stage returned first, or the merit
+    there is not finite). ``merit_refreshed / merit_after`` is how
     much refreshing the frames changed the problem: 1 on planes, where the frames do not
     turn (``tools/trace_solve.py``)."""
 
@@ -1047,7 +1049,7 @@ class SQPSolver:
             t0 = time.perf_counter()
             mpcc.refresh_frames(ws, it)
             merit0, viol0 = self._violation(mpcc, ws, it, eps)
-            if previous is not None:
+            if previous is not None and np.isfinite(merit0):
                 previous.merit_refreshed = float(merit0)
             run.violation = viol0
             timings.assembly += time.perf_counter() - t0
@@ -1160,7 +1162,7 @@ class SQPSolver:
                 run.used, eps, viol0, merit0, float(np.max(np.abs(d) / mpcc.variable_scale())),
                 alpha if accepted else 0.0, str(qp_status).rsplit(".", 1)[-1],
                 int(results.info.iter), qp_time, qp_mode, plain_status, plain_time,
-                float(merit) if accepted and not reason else None,  # a shortened step: not measured
+                float(merit) if accepted and not (reason and run.shorten) else None,  # shortened: not measured
             )
             run.history.append(entry)
             previous = entry if entry.merit_after is not None else None

@@ -122,6 +122,12 @@ def test_exact_deepest_judges_what_the_grid_puts_inside_with_exact_distances():
     with_nan[3] = np.nan
     with np.errstate(invalid="ignore"):  # the grid's cell index of a NaN point
         assert np.isnan(exact_deepest(grid, with_nan)[0])
+    # Given distances: the same answer; one per point, or a clear error.
+    assert exact_deepest(grid, into_wall, grid.distance(into_wall)) == exact_deepest(grid, into_wall)
+    assert exact_deepest(grid, np.zeros((0, 3))) == (np.inf, -1)
+    for bad in (grid.distance(into_wall)[:-1], grid.distance(into_wall)[:, None]):
+        with pytest.raises(ValueError, match="phi must have shape"):
+            exact_deepest(grid, into_wall, bad)
     # The loop's whole-cloud test over a batch of poses: the pruned walk and brute force
     # give the per-pose exact minima of exact_deepest.
     from stocs_pin.oracle import ClosestPoints

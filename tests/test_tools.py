@@ -168,8 +168,9 @@ def test_trace_solve_measures_the_frame_refreshes(load_tool, capsys):
     """The SQP's log says what refreshing the contact frames does to the merit of each
     accepted point: nothing on a plane (the frames do not turn: the ratio is exactly 1),
     and on box_bowl's faceted dish the refreshed frames raise it (the corners' facet normals
-    change under the SQP). The QP kinds account for every QP, and the tool exits 0 on a
-    successful plan, 2 on an unknown task."""
+    change under the SQP). A failed plain QP is logged with the elastic iteration it led to
+    (sphere_roll has some), and the tool's kinds count each proxsuite QP once, with its own
+    seconds. The tool exits 0 on a successful plan, 2 on an unknown task."""
     from stocs_pin.stocs import solve_task
     from stocs_pin.tasks import load_builtin
 
@@ -177,17 +178,28 @@ def test_trace_solve_measures_the_frame_refreshes(load_tool, capsys):
     assert tool.main(["box_push"]) == 0
     out = capsys.readouterr().out
     assert "box_push: converged, success" in out and "median ratio 1.00" in out
-    for name in ("box_push", "box_bowl"):
+    failed_plain = 0
+    for name in ("box_push", "box_bowl", "sphere_roll"):
         result = solve_task(load_builtin(name))
         assert result.success, name
         qps = [q for it in result.iterations for q in it.qps]
-        assert sum(n for n, _ in tool.qp_kinds(qps).values()) == len(qps)
-        assert sum(t for _, t in tool.qp_kinds(qps).values()) == pytest.approx(sum(q.qp_time for q in qps))
+        assert len(qps) <= sum(it.sqp_iterations for it in result.iterations)
+        for q in qps:
+            assert q.qp_mode == "elastic" or not q.plain_status, (name, q)
+            assert 0.0 <= q.plain_time <= q.qp_time and (q.plain_time > 0) == bool(q.plain_status), (name, q)
+        failed_plain += sum(bool(q.plain_status) for q in qps)
+        kinds = tool.qp_kinds(qps)
+        assert kinds.get("plain QP solved", (0, 0.0))[0] == sum(q.qp_mode == "plain" for q in qps)
+        assert kinds.get("elastic QP", (0, 0.0))[0] == sum(q.qp_mode == "elastic" for q in qps)
+        assert sum(n for k, (n, _) in kinds.items() if k.startswith("plain QP ") and k != "plain QP solved") == \
+            sum(bool(q.plain_status) for q in qps)
+        assert sum(t for _, t in kinds.values()) == pytest.approx(sum(q.qp_time for q in qps))
         ratios = tool.refresh_ratios(qps)
         assert len(ratios) >= 2, name
         if name == "box_push":
             assert np.all(ratios == 1.0)
-        else:
+        elif name == "box_bowl":
             assert ratios.max() > tool.JUMP_RATIO
+    assert failed_plain > 0  # sphere_roll's plain QPs proven infeasible before elastic ones
     assert tool.main(["no_such_task"]) == 2
     assert "unknown built-in task" in capsys.readouterr().err

@@ -225,7 +225,9 @@ def _seed(offset: int):
         obj = data["object"]
         if "mesh" not in obj:
             return None
-        obj["seed"] = int(obj.get("seed", 0)) + offset
+        seed = obj.get("seed", 0)
+        # A seed the reader would reject stays as it is, so that the variant is rejected too.
+        obj["seed"] = seed + offset if isinstance(seed, int) and not isinstance(seed, bool) else seed
         return data
 
     return reseed

@@ -4,9 +4,12 @@
 Solves one task with its defaults (TAMVO+SD+TS unless ``--oracle``) and prints, per outer
 iteration, from the SQP's own log (:class:`stocs_pin.sqp.IterationLog`):
 
-- the QPs by kind, with count and seconds: plain QPs that solved; plain QPs that failed
-  (by proxsuite's status: proven infeasible, or at its iteration cap) and were followed by
-  an elastic one; elastic QPs taken directly (a run of infeasible linearisations);
+- the QPs given to proxsuite by kind, with count and seconds (an SQP iteration whose plain
+  QP failed gives two: that one and the elastic one): plain QPs that solved; plain QPs that failed
+  (by proxsuite's status: proven infeasible, or at its iteration cap), each followed by an
+  elastic one; the elastic QPs (after a failed plain one, or directly in a run of
+  infeasible linearisations); and the SQP iterations the log has no entry for (a failed
+  plain QP of a plain-only stage, or a QP that failed outright);
 - the frame refreshes: the contact frames (normals, pyramid edges) are parameters of each
   linearisation, refreshed after every accepted step. ``merit_refreshed / merit_after`` is
   the l1 merit of the accepted point with its new frames over the merit the line search
@@ -48,20 +51,25 @@ JUMP_RATIO = 1.5
 
 
 def qp_kinds(qps: list[IterationLog]) -> dict[str, tuple[int, float]]:
-    """``{kind: (count, seconds)}`` of an inner solve's QPs: ``plain solved``, ``plain
-    <STATUS>, then elastic`` (the failed plain QP's seconds and the elastic one's together),
-    ``elastic directly``."""
+    """``{kind: (count, seconds)}`` of the QPs an inner solve logged, each QP proxsuite was
+    given counted once (a reduced QP's full-QP retry at proxsuite's cap is part of its QP):
+    ``plain QP solved``; ``plain QP <status>`` for one that failed (proven infeasible, or at
+    the cap) before an elastic one, with its own seconds (``plain_time``); ``elastic QP``
+    with the elastic one's seconds."""
     out: dict[str, list] = {}
-    for q in qps:
-        if q.qp_mode == "plain":
-            kind = "plain solved" if q.qp_status == "PROXQP_SOLVED" else f"plain {q.qp_status}"
-        elif q.plain_status:
-            kind = f"plain {q.plain_status.removeprefix('PROXQP_')}, then elastic"
-        else:
-            kind = "elastic directly"
+
+    def add(kind: str, seconds: float) -> None:
         entry = out.setdefault(kind, [0, 0.0])
         entry[0] += 1
-        entry[1] += q.qp_time
+        entry[1] += seconds
+
+    for q in qps:
+        if q.qp_mode == "plain":
+            add("plain QP solved", q.qp_time)
+            continue
+        if q.plain_status:
+            add(f"plain QP {q.plain_status.removeprefix('PROXQP_')}", q.plain_time)
+        add("elastic QP", q.qp_time - q.plain_time)
     return {k: (n, t) for k, (n, t) in out.items()}
 
 
@@ -74,7 +82,8 @@ def refresh_ratios(qps: list[IterationLog]) -> np.ndarray:
 
 
 def _load(spec: str, seed: int | None, models: Path):
-    """``(problem, points, task)`` of a built-in name, a task file or ``paper:NAME``."""
+    """``(paper task or None, problem, points, task)`` of a built-in name, a task file or
+    ``paper:NAME``."""
     if spec.startswith("paper:"):
         name = spec.removeprefix("paper:")
         ptask = load_paper_tasks(models, names=[name], seed=0 if seed is None else seed)[name]
@@ -110,14 +119,20 @@ def main(argv=None) -> int:
     seconds = time.perf_counter() - t0
     qps = sum(it.sqp_iterations for it in result.iterations)
     print(f"{args.task}: {result.status}, {'success' if result.success else 'FAILED'}, "
-          f"{result.outer_iterations} outer iteration(s), {qps} QPs, {seconds:.2f} s")
+          f"{result.outer_iterations} outer iteration(s), {qps} QPs (SQP iterations), {seconds:.2f} s")
     all_ratios = []
     for k, it in enumerate(result.iterations, start=1):
         qp_seconds = sum(q.qp_time for q in it.qps)
         print(f"outer {k}: {it.index_points:.2f} index points per step, {it.sqp_iterations} QPs, "
               f"{it.time:.2f} s, {qp_seconds:.2f} s in QPs")
         for name, (n, t) in sorted(qp_kinds(it.qps).items(), key=lambda kv: -kv[1][1]):
-            print(f"    {name:40s} {n:4d} QPs  {t:8.2f} s")
+            print(f"    {name:40s} {n:4d} proxsuite QPs  {t:8.2f} s")
+        # The SQP counts its iterations (a plain QP and the elastic one after it are one); a
+        # few leave no log entry (a failed plain QP of a plain-only stage, a QP that failed
+        # outright).
+        unlogged = it.sqp_iterations - len(it.qps)
+        if unlogged > 0:
+            print(f"    {'SQP iterations not in the log':40s} {unlogged:4d}")
         ratios = refresh_ratios(it.qps)
         all_ratios.append(ratios)
         if len(ratios):
@@ -133,7 +148,7 @@ def main(argv=None) -> int:
     ratios = np.concatenate(all_ratios) if all_ratios else np.zeros(0)
     if len(ratios):
         print(f"all frame refreshes: {len(ratios)}, median ratio {np.median(ratios):.2f}, "
-              f"{int((ratios > JUMP_RATIO).sum())} above {JUMP_RATIO}x")
+              f"{int((ratios > JUMP_RATIO).sum())} above {JUMP_RATIO}x, largest {ratios.max():.3g}x")
     if result.verification and not result.success:
         for failure in result.verification.get("failures", []):
             print(f"    check: {failure}")

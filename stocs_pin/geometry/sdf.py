@@ -83,7 +83,10 @@ def exact_deepest(environment, world: np.ndarray, phi: np.ndarray | None = None,
     :func:`exact_deepest_per_pose`."""
     world = as_points(world, "world")
     if phi is not None:
-        phi = np.asarray(phi, dtype=np.float64).reshape(1, -1)
+        phi = np.asarray(phi, dtype=np.float64)
+        if phi.shape != (len(world),):
+            raise ValueError(f"phi must have shape ({len(world)},) (one distance per point), got {phi.shape}")
+        phi = phi[None]
     values, index = _exact_deepest_batch(environment, world[None], phi, count)
     return float(values[0]), int(index[0])
 
@@ -94,7 +97,9 @@ def exact_deepest_per_pose(environment, world: np.ndarray, phi: np.ndarray | Non
     ``world`` (T, n, 3), ``phi`` its broad-phase distances (T, n) if known. Returns (T,):
     per pose the broad phase's minimum, exact where it puts points inside (one grouped
     :func:`exact_minima` call over the poses, not a loop); NaN where any distance is NaN,
-    inf for no points."""
+    inf for no points. The same values as a loop of :func:`exact_deepest` (a field whose
+    arithmetic depends on the batch, a half-space's BLAS product, may differ in the last
+    bit)."""
     world = np.asarray(world, dtype=np.float64)
     if world.ndim != 3 or world.shape[2] != 3:
         raise ValueError(f"world must have shape (T, n, 3), got {world.shape}")
