@@ -130,7 +130,7 @@ class ScholtesOptions:
             after 1e-4), warm-started from that stage's solution, then eps_min again. On
             plane_mustard seed 2 and plate_plate seed 1 the 1e-6 stage crept (4 plain QPs
             cut the violation by less than half) and the plan ended relaxed; with the
-            intermediate stage both reach true contact (README). Default True.
+            intermediate stage both reach true contact (docs/true_contact.md). Default True.
         face_normal_pass: once the final stage has converged (or polishing has), take up to
             :data:`FACE_PASS_QPS` more QPs at eps_min with every friction frame about the
             normal of the contact's nearest mesh face (``MPCCWorkspace.face_normals``;
@@ -234,8 +234,8 @@ INTERRUPT_HALVINGS = 8
 #: leaves the looser relaxation, which fails the true-contact check. Chosen on box_ledge
 #: (seed 3: 8 QPs at a rate of 0.21 per QP, stopped at 3.3e-7 by the budget of 20, true
 #: contact in 2 more). Held out (tools/check_constants.py, the mesh tasks but box_ledge, and
-#: Table II): it never fires there, so FINISH_EXTRA = 0 gives the same solves (README: "When
-#: the QP budget ends a converging solve"). The same rule lets polishing rounds go on past
+#: Table II): it never fires there, so FINISH_EXTRA = 0 gives the same solves (docs/true_contact.md:
+#: "When the QP budget ends a converging solve"). The same rule lets polishing rounds go on past
 #: ``polish_iterations`` and the budget (:meth:`SQPSolver._polish`).
 FINISH_EXTRA = 5
 FINISH_WINDOW = 3
@@ -244,7 +244,7 @@ FINISH_RATE = 0.5
 #: QPs the final pass about the mesh faces' normals may take
 #: (:attr:`ScholtesOptions.face_normal_pass`), past the budget if need be. From converged
 #: plans it took 0-5 per inner solve on the built-in and paper tasks in the sixth session
-#: (README: "Friction cones about the mesh's faces"). Before its start was rebalanced and
+#: (docs/true_contact.md: "Friction cones about the mesh's faces"). Before its start was rebalanced and
 #: its distance rows took the faces' normals, it crept linearly where it failed (box_ledge
 #: seed 3: 20 QPs were not enough); box_ledge seeds 3, 5, 6 and plate_plate seed 3, not
 #: used to set it, now pass within it.

@@ -161,8 +161,8 @@ class StocsOptions:
             of up to the object's size per step, and the plan slid where it must roll or
             stick. On plane_drug the bottle's rim slid 2 mm per step with friction inside
             the cone; from 1e-4 its plan obeys the friction law, in true contact. A plan
-            that passes the check is never restarted (README: the measurement on all 31
-            tasks and on other cloud seeds). False ends the loop there, as the paper's.
+            that passes the check is never restarted (docs/true_contact.md: the measurement on
+            all 31 tasks and on other cloud seeds). False ends the loop there, as the paper's.
             Default True.
         time_limit: wall-clock budget of the loop, s, or None (no limit, the default). It
             is checked after every accepted SQP step (through the SQP ``interrupt`` hook)
@@ -786,7 +786,7 @@ def _tight_restart_eps(opts: StocsOptions, solver: SQPSolver, mpcc: InnerMPCC, w
     if not opts.tight_restart or sqp_res.status is not Status.RELAXED or sqp_res.out_of_budget:
         return None, None
     # From 1e-2 the restart is a homotopy (1e-4, 1e-6); from 1e-4 it is a lone stage at
-    # eps_min, measured on one case only (plate_plate seed 1: true contact, see the README).
+    # eps_min, measured on one case only (plate_plate seed 1: true contact, docs/true_contact.md).
     schedule = opts.sqp.scholtes.schedule(sqp_res.eps)
     if len(schedule) < 2:
         return None, None

@@ -19,7 +19,7 @@ iteration, from the SQP's own log (:class:`stocs_pin.sqp.IterationLog`):
   and the largest.
 
 With ``--qps`` also the SQP table of every QP. Not a test: a diagnostic for notes and
-issue reports (the README's True contact and Scanned table tops sections quote it).
+issue reports (docs/true_contact.md and the README's Scanned table tops section quote it).
 
     python tools/trace_solve.py TASK [--seed N] [--oracle NAME] [--models DIR] [--qps]
 

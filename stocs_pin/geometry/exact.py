@@ -46,7 +46,7 @@ FEATURE_TOLERANCE = 1e-9
 #: face got a gradient 76 deg off the true one, its linearised distance row was wrong to
 #: first order, and the pass's line search could not converge (box_ledge with friction
 #: 0.6: the plan kept an unsaturated sliding force, 7e-3 W of dissipation). Held out: the
-#: built-in and paper tasks and the seeded solves (README, True contact).
+#: built-in and paper tasks and the seeded solves (docs/true_contact.md).
 FACE_BLEND = 1e-5
 
 #: Edges whose two faces meet at less than this angle (rad) are *smooth*: a tessellated
