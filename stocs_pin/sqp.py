@@ -1086,13 +1086,13 @@ class SQPSolver:
             plain_status, plain_time = "", 0.0
             if tried_plain:
                 results, qp_time, solved = self._solve_qp(qp_layout, sp.diags(weights).tocsc(), A, b, C, l_all, u_all)
-                if not solved:
-                    plain_status, plain_time = str(results.info.status).rsplit(".", 1)[-1], qp_time
                 if solved:
                     retry_backoff = 1
-                elif elastic_run:
-                    # A failed retry during an elastic run: wait twice as long next time.
-                    retry_wait, retry_backoff = retry_backoff, 2 * retry_backoff
+                else:
+                    plain_status, plain_time = str(results.info.status).rsplit(".", 1)[-1], qp_time
+                    if elastic_run:
+                        # A failed retry during an elastic run: wait twice as long next time.
+                        retry_wait, retry_backoff = retry_backoff, 2 * retry_backoff
             qp_mode = "plain"
             if not solved and not elastic:
                 run.used += 1

@@ -1027,7 +1027,7 @@ def load_task(path: str | os.PathLike, *, cache_dir: str | os.PathLike | None = 
         try:
             poses[key] = settled_placement(environment, points, poses[key], body.com, gravity)
         except ValueError as exc:
-            raise TaskError(f"{label}: [{key}] settle = true, but the pose cannot be settled: {exc}") from None
+            pose_readers[key].key_error("settle", f"= true, but the pose cannot be settled: {exc}")
     start, goal = poses["start"], poses["goal"]
     _check_pose(label, "start", start, bounds, environment, points, start_tolerance)
     _check_pose(label, "goal", goal, bounds, environment, points, goal_tolerance)
