@@ -44,11 +44,9 @@ def _geometry(args) -> int:
 
 
 def _load_task(spec: str, seed: int | None = None):
-    from .tasks import builtin_tasks, load_builtin, load_task
+    from .tasks import resolve_task
 
-    if spec in builtin_tasks():
-        return load_builtin(spec, seed=seed)
-    return load_task(spec, seed=seed)
+    return resolve_task(spec, seed=seed)
 
 
 def _solve(args) -> int:

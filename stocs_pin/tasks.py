@@ -143,6 +143,7 @@ __all__ = [
     "clearance",
     "load_builtin",
     "load_task",
+    "resolve_task",
     "rest_placement",
     "settled_placement",
 ]
@@ -1080,3 +1081,18 @@ def load_builtin(name: str, **kwargs) -> Task:
             f"unknown built-in task {name!r}{did_you_mean(name, tasks)}; available: {', '.join(tasks) or 'none'}"
         )
     return load_task(tasks[name], **kwargs)
+
+
+def resolve_task(spec: str | os.PathLike, **kwargs) -> Task:
+    """Load a task named on a command line: a built-in name, else a task file.
+
+    ``spec`` is a key of :func:`builtin_tasks` (tried first), or a path: it ends in
+    ``.toml``, contains a folder separator, or names an existing file. Anything else is
+    taken as a mistyped built-in name, and the error suggests the nearest ones.
+    ``kwargs`` go to :func:`load_task` (``seed``, ``cache_dir``).
+    """
+    text = os.fspath(spec)
+    if text in builtin_tasks():
+        return load_builtin(text, **kwargs)
+    looks_like_path = text.endswith(".toml") or os.sep in text or "/" in text or Path(text).is_file()
+    return load_task(text, **kwargs) if looks_like_path else load_builtin(text, **kwargs)

@@ -67,6 +67,9 @@ def test_bad_task_and_bad_oracle_are_exit_code_2(capsys, tmp_path):
     assert "bad.toml" in capsys.readouterr().err
     assert main(["solve", "box_push", "--oracle", "best"]) == 2
     assert "unknown oracle" in capsys.readouterr().err
+    # A mistyped built-in name is not taken for a file name.
+    assert main(["solve", "box_psh"]) == 2
+    assert "unknown built-in task 'box_psh' (did you mean 'box_push'?)" in capsys.readouterr().err
 
 
 def test_written_files_have_ordinary_permissions(tmp_path):

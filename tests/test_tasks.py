@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import re
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
@@ -23,6 +24,7 @@ from stocs_pin.tasks import (
     clearance,
     load_builtin,
     load_task,
+    resolve_task,
     rest_placement,
     settled_placement,
 )
@@ -494,6 +496,25 @@ def test_invalid_toml_and_missing_file(tmp_path):
         TaskError, match=r"unknown built-in task 'box_psh' \(did you mean 'box_push'\?\)"
     ):
         load_builtin("box_psh")
+
+
+def test_resolve_task_takes_built_in_names_then_paths(tmp_path, monkeypatch):
+    assert resolve_task("box_push").source == load_builtin("box_push").source
+    file = tmp_path / "mine.toml"
+    file.write_text(builtin_tasks()["box_push"].read_text().replace('"../', f'"{MODELS_DIR.as_posix()}/'))
+    monkeypatch.chdir(tmp_path)
+    # A file given without a folder or suffix is still a file.
+    no_suffix = tmp_path / "mine"
+    no_suffix.write_text(file.read_text())
+    for spec in (file, str(file), "mine.toml", "mine"):
+        assert resolve_task(spec).source == Path(spec).resolve(), spec
+    assert resolve_task("box_push", seed=3).seed == 3
+    with pytest.raises(TaskError, match=r"unknown built-in task 'box_psh' \(did you mean 'box_push'\?\)"):
+        resolve_task("box_psh")
+    with pytest.raises(TaskError, match=r"gone\.toml: task file .* does not exist"):
+        resolve_task("gone.toml")
+    with pytest.raises(TaskError, match=r"does not exist"):
+        resolve_task("sub/gone")
 
 
 def test_task_error_is_value_error():

@@ -44,7 +44,7 @@ from stocs_pin.oracle import OracleKind  # noqa: E402
 from stocs_pin.paper import DEFAULT_MODELS_DIR, PaperTaskError, load_paper_tasks  # noqa: E402
 from stocs_pin.sqp import IterationLog  # noqa: E402
 from stocs_pin.stocs import solve, stocs_options_for  # noqa: E402
-from stocs_pin.tasks import TaskError, load_builtin, load_task  # noqa: E402
+from stocs_pin.tasks import TaskError, resolve_task  # noqa: E402
 
 #: A refresh that raises the merit by more than this factor is counted as a jump.
 JUMP_RATIO = 1.5
@@ -88,8 +88,7 @@ def _load(spec: str, seed: int | None, models: Path):
         name = spec.removeprefix("paper:")
         ptask = load_paper_tasks(models, names=[name], seed=0 if seed is None else seed)[name]
         return ptask, ptask.problem, ptask.points, ptask.task
-    kwargs = {} if seed is None else {"seed": seed}
-    task = load_task(spec, **kwargs) if spec.endswith(".toml") else load_builtin(spec, **kwargs)
+    task = resolve_task(spec, seed=seed)
     return None, task.problem, task.points, task
 
 
