@@ -54,6 +54,8 @@ def _solve(args) -> int:
     from .progress import SolveProgress
     from .stocs import solve_task, stocs_options_for
 
+    if args.resume and args.checkpoint is None:
+        raise ValueError("--resume needs --checkpoint STEM, the checkpoint to continue from")
     task = _load_task(args.task, seed=args.seed)
     limits = {"time_limit": args.time_limit}
     if args.max_outer is not None:
@@ -65,7 +67,7 @@ def _solve(args) -> int:
         print(f"{task.name}: {task.n_points} points{seed}, T = {task.problem.n_steps}, oracle "
               f"{args.oracle}, at most {options.max_outer_iterations} outer iterations{limit}")
     with SolveProgress(task.name, enabled=None if not args.quiet else False) as progress:
-        result = solve_task(task, options, progress=progress)
+        result = solve_task(task, options, progress=progress, checkpoint=args.checkpoint, resume=args.resume)
     _print_summary(result)
     _print_check(result)
     if args.out is not None:
@@ -386,6 +388,12 @@ def build_parser() -> argparse.ArgumentParser:
     sol.add_argument("--seed", type=_nonnegative_int, default=None, metavar="N",
                      help="point-cloud sampling seed, replacing the task file's [object] seed "
                           "(mesh objects only; default: the file's, else 0)")
+    sol.add_argument("--checkpoint", type=Path, default=None, metavar="STEM",
+                     help="write the solve's state to STEM.npz / STEM.json after every outer "
+                          "iteration (atomically), so that a stopped solve can be continued")
+    sol.add_argument("--resume", action="store_true",
+                     help="continue the solve saved in --checkpoint STEM (the same task, seed and "
+                          "oracle; --time-limit counts the time already spent)")
     _add_robot_flags(sol, in_solve=True)
     sol.set_defaults(func=_solve)
     rob = sub.add_parser("robot", help="map a saved result onto a robot arm (IK, torques, collisions)",

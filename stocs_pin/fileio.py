@@ -1,4 +1,5 @@
-"""Atomic file writes: nothing half-written is ever left under the final name."""
+"""Atomic file writes (nothing half-written is ever left under the final name) and the
+ragged per-step arrays of result and checkpoint files."""
 
 from __future__ import annotations
 
@@ -83,3 +84,26 @@ def load_pair(path: str | os.PathLike, what: str, formats) -> tuple[dict, dict, 
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise ValueError(f"{npz_path}: not a readable {what} archive ({type(exc).__name__}: {exc})") from exc
     return summary, arrays, npz_path, json_path
+
+
+def pack_ragged(name: str, items, width: int | None = None) -> dict:
+    """A list of arrays of different lengths (one per time step) as ``name_flat`` (their
+    concatenation: int64, or float64 rows of ``width``) and ``name_lengths`` (int64)."""
+    import numpy as np
+
+    lengths = np.array([len(a) for a in items], dtype=np.int64)
+    if width is None:
+        flat = np.concatenate([np.asarray(a, dtype=np.int64) for a in items]) if items else np.zeros(0, np.int64)
+    else:
+        flat = np.concatenate([np.asarray(a, dtype=np.float64).reshape(-1, width) for a in items]) if items \
+            else np.zeros((0, width))
+    return {f"{name}_flat": flat, f"{name}_lengths": lengths}
+
+
+def unpack_ragged(name: str, arrays) -> list:
+    """The list of arrays that :func:`pack_ragged` stored under ``name`` in ``arrays``."""
+    import numpy as np
+
+    flat, lengths = arrays[f"{name}_flat"], arrays[f"{name}_lengths"]
+    ends = np.cumsum(lengths)
+    return [flat[e - n : e] for n, e in zip(lengths, ends)]

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Provenance", "git_commit", "options_as_dict", "task_digest"]
+__all__ = ["Provenance", "git_commit", "options_as_dict", "problem_digest", "task_digest"]
 
 
 def task_digest(task) -> str:
@@ -26,7 +26,13 @@ def task_digest(task) -> str:
     the environment parts (their signed-distance parameters; meshes by vertices and faces),
     the robot patch, start and goal, time grid, friction and bounds. File names and paths do
     not enter it, so a moved task file keeps its digest."""
-    p = task.problem
+    return problem_digest(task.problem, task.points, task.environment_parts)
+
+
+def problem_digest(problem, points, environment_parts=(), object_mesh=None) -> str:
+    """:func:`task_digest` of a problem, its object's cloud ``points`` and environment
+    parts, and (when given) the object mesh's vertices and faces."""
+    p = problem
     h = hashlib.sha256()
 
     def add(*arrays):
@@ -35,20 +41,22 @@ def task_digest(task) -> str:
             h.update(str(arr.shape).encode())
             h.update(arr.tobytes())
 
-    add(task.points, p.body.mass, p.body.com, p.body.inertia, p.start.homogeneous, p.goal.homogeneous,
+    add(points, p.body.mass, p.body.com, p.body.inertia, p.start.homogeneous, p.goal.homogeneous,
         p.start_tolerance, p.goal_tolerance, p.n_steps, p.dt, p.friction, p.friction_edges, p.gravity,
         p.bounds.position, p.bounds.velocity, p.bounds.angular_velocity, p.bounds.force)
     h.update(f"sliding={p.sliding} quasi_dynamic={p.quasi_dynamic}".encode())
     if p.robot is not None:
         add(p.robot.points, p.robot.normals, p.robot.friction)
-    for part in task.environment_parts:
+    for part in environment_parts:
         h.update(part.kind.encode())
         if part.mesh is not None:
             add(part.mesh.vertices, part.mesh.faces)
         else:
             h.update(repr(part.sdf).encode())
-    if not task.environment_parts:
+    if not environment_parts:
         h.update(repr(p.environment).encode())
+    if object_mesh is not None:
+        add(object_mesh.vertices, object_mesh.faces)
     return h.hexdigest()
 
 

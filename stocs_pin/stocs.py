@@ -40,7 +40,8 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .fileio import load_pair, save_pair
+from .checkpoint import LoopState, load_checkpoint, save_checkpoint, solve_digest
+from .fileio import load_pair, pack_ragged, save_pair, unpack_ragged
 from .mpcc import InnerMPCC, Iterate
 from .oracle import ClosestPoints, OracleOptions, select, support_points
 from .problem import TrajectoryProblem
@@ -331,13 +332,13 @@ class StocsResult:
             "robot_forces": self.robot_forces,
             "refined_points": np.asarray(self.refined_points, dtype=np.float64).reshape(-1, 3),
         }
-        arrays.update(_pack("contact_indices", self.contact_indices))
+        arrays.update(pack_ragged("contact_indices", self.contact_indices))
         if self.contact_parts is not None:
-            arrays.update(_pack("contact_parts", self.contact_parts))
-        arrays.update(_pack("contact_points", self.contact_points, width=3))
-        arrays.update(_pack("contact_forces", self.contact_forces, width=3))
+            arrays.update(pack_ragged("contact_parts", self.contact_parts))
+        arrays.update(pack_ragged("contact_points", self.contact_points, width=3))
+        arrays.update(pack_ragged("contact_forces", self.contact_forces, width=3))
         flat_hist = [idx for outer in self.index_history for idx in outer]
-        arrays.update(_pack("index_history", flat_hist))
+        arrays.update(pack_ragged("index_history", flat_hist))
         arrays["index_history_steps"] = np.array([len(o) for o in self.index_history], dtype=np.int64)
         return save_pair(path, arrays, self.summary())
 
@@ -358,7 +359,7 @@ class StocsResult:
 
     @classmethod
     def _from_parts(cls, summary: dict, d: dict, json_path: Path) -> StocsResult:
-        hist_flat = _unpack("index_history", d)
+        hist_flat = unpack_ragged("index_history", d)
         hist, pos = [], 0
         for n in d["index_history_steps"]:
             hist.append(hist_flat[pos : pos + n])
@@ -377,9 +378,9 @@ class StocsResult:
             twists=d["twists"],
             robot_points=d["robot_points"],
             robot_forces=d["robot_forces"],
-            contact_indices=_unpack("contact_indices", d),
-            contact_points=_unpack("contact_points", d),
-            contact_forces=_unpack("contact_forces", d),
+            contact_indices=unpack_ragged("contact_indices", d),
+            contact_points=unpack_ragged("contact_points", d),
+            contact_forces=unpack_ragged("contact_forces", d),
             index_history=hist,
             iterations=iterations,
             penetration=summary["penetration"],
@@ -390,7 +391,7 @@ class StocsResult:
             verification=summary.get("verification"),
             provenance=Provenance.from_dict(prov, str(json_path)) if prov is not None else None,
             refined_points=d["refined_points"] if "refined_points" in d else np.zeros((0, 3)),
-            contact_parts=_unpack("contact_parts", d) if "contact_parts_flat" in d else None,
+            contact_parts=unpack_ragged("contact_parts", d) if "contact_parts_flat" in d else None,
         )
         n = len(result.pose_array)
         if result.pose_array.ndim != 2 or result.pose_array.shape[1] != 7 or n != summary["n_steps"]:
@@ -399,22 +400,6 @@ class StocsResult:
             if len(getattr(result, name)) != n:
                 raise ValueError(f"{name} has {len(getattr(result, name))} steps, expected {n}")
         return result
-
-
-def _pack(name: str, items: list[np.ndarray], width: int | None = None) -> dict:
-    lengths = np.array([len(a) for a in items], dtype=np.int64)
-    if width is None:
-        flat = np.concatenate([np.asarray(a, dtype=np.int64) for a in items]) if items else np.zeros(0, np.int64)
-    else:
-        flat = np.concatenate([np.asarray(a, dtype=np.float64).reshape(-1, width) for a in items]) if items \
-            else np.zeros((0, width))
-    return {f"{name}_flat": flat, f"{name}_lengths": lengths}
-
-
-def _unpack(name: str, d: dict) -> list[np.ndarray]:
-    flat, lengths = d[f"{name}_flat"], d[f"{name}_lengths"]
-    ends = np.cumsum(lengths)
-    return [flat[e - n : e] for n, e in zip(lengths, ends)]
 
 
 def stocs_options_for(task, kind=None, **overrides) -> StocsOptions:
@@ -433,6 +418,8 @@ def solve(
     object_mesh=None,
     environment_parts=(),
     progress: Callable[[OuterIterationLog, int], None] | None = None,
+    checkpoint: str | os.PathLike | None = None,
+    resume: bool = False,
 ) -> StocsResult:
     """Plan a trajectory with STOCS.
 
@@ -451,6 +438,15 @@ def solve(
             with both, the check includes the exact Coal mesh-level penetration.
         progress: called after each outer iteration with its log and the iteration cap
             (e.g. :func:`stocs_pin.progress.solve_progress`, a progress bar).
+        checkpoint: a file stem: the loop's state is written to ``checkpoint.npz`` and
+            ``checkpoint.json`` (atomically, no pickle) before every outer iteration after
+            the first, and when the time limit or the outer-iteration cap stops the loop
+            (:mod:`stocs_pin.checkpoint`).
+        resume: continue from ``checkpoint``, which must exist and be of this solve (the
+            same problem, cloud, mesh, parts and options; the time limit, which counts the
+            time already spent, and the outer-iteration cap may differ). A solve killed
+            and resumed gives the result of the uninterrupted one; a solve stopped by its
+            limits goes on from where they stopped it.
     """
     opts = options or StocsOptions()
     cloud = np.ascontiguousarray(cloud, dtype=np.float64)
@@ -458,14 +454,21 @@ def solve(
         raise ValueError(f"cloud must be a non-empty (n, 3) array, got shape {cloud.shape}")
     if not np.all(np.isfinite(cloud)):
         raise ValueError("cloud must be finite")
-    t_start = time.perf_counter()
+    if resume and checkpoint is None:
+        raise ValueError("resume=True needs the checkpoint to resume from")
+    digest = solve_digest(problem, cloud, opts, object_mesh, environment_parts) if checkpoint is not None else ""
+    state = load_checkpoint(checkpoint, digest) if resume else None
+    t_start = time.perf_counter() - (state.elapsed if state is not None else 0.0)
 
     def time_left() -> bool:
         return opts.time_limit is None or time.perf_counter() - t_start < opts.time_limit
 
     n_given = len(cloud)
     closest = ClosestPoints(cloud, problem.environment)
-    if opts.touch_points and object_mesh is not None:
+    if state is not None:
+        cloud = np.ascontiguousarray(state.cloud, dtype=np.float64)  # with its touch points and mesh samples
+        closest = ClosestPoints(cloud, problem.environment)
+    elif opts.touch_points and object_mesh is not None:
         band = opts.loaded_gap_tolerance if np.isfinite(opts.loaded_gap_tolerance) else LOADED_GAP_TOLERANCE
         touching = touch_vertices(problem, object_mesh.vertices, cloud, band)
         if len(touching):
@@ -489,8 +492,23 @@ def solve(
     history: list[list[np.ndarray]] = []
     logs: list[OuterIterationLog] = []
     status, message, success = Status.ITERATION_LIMIT, "outer iteration limit reached", False
-    sqp_res, timed_out, resumable = None, None, False
+    timed_out = None
+    # What the next outer iteration needs of the last inner solve: whether it ended at an
+    # infeasible linearisation, and whether (and at which eps) a relaxed solve may resume.
+    ended_infeasible, resumable, resume_eps = False, False, None
     restart_eps, restarted_at = None, 0  # tight restart: where the homotopies start, and when
+    first = 1
+    if state is not None:
+        index_sets, contact_sets = list(state.index_sets), list(state.contact_sets)
+        mpcc = _inner_problem(problem, cloud, contact_sets, n_parts)
+        ws = mpcc.new_workspace()
+        ws.helper_axis, ws.fixed_zero, ws.face_normals = state.helper_axis.copy(), state.fixed_zero, state.face_normals
+        it = Iterate(state.positions.copy(), state.rotations.copy(), state.values.copy())
+        mpcc.refresh_frames(ws, it)
+        history, logs = state.history, state.logs
+        ended_infeasible, resumable, resume_eps = state.ended_infeasible, state.resumable, state.resume_eps
+        restart_eps, restarted_at = state.restart_eps, state.restarted_at
+        first = state.completed + 1
     # Where the environment's gradient is reliable at any depth (the half-space), a sinking
     # step itself is handed back: its deepest points are the most telling. Elsewhere it is
     # shortened to stay within the limit, so that no cloud point is carried past a medial
@@ -500,11 +518,21 @@ def solve(
     if opts.verbose:
         log.info("%5s %8s %5s %10s %10s %10s %8s", "outer", "idx/step", "QPs", "penetr.", "compl.",
                  "balance", "time")
-    for k in range(1, opts.max_outer_iterations + 1):
+
+    def save(completed: int) -> None:
+        if checkpoint is not None:
+            save_checkpoint(checkpoint, LoopState(
+                completed, time.perf_counter() - t_start, cloud, index_sets, contact_sets, it.positions,
+                it.rotations, it.values, ws.helper_axis, ws.fixed_zero, ws.face_normals, history, logs,
+                ended_infeasible, resumable, resume_eps, restart_eps, restarted_at), digest)
+
+    for k in range(first, opts.max_outer_iterations + 1):
+        if k > first:
+            save(k - 1)
         t_iter = time.perf_counter()
         new_sets = select(opts.oracle, closest, it.rotations, it.positions, index_sets,
                           keep_deeper_than=opts.penetration_tolerance if opts.deep_candidates else None)
-        if opts.support_points and sqp_res is not None and _ended_infeasible(sqp_res):
+        if opts.support_points and ended_infeasible:
             new_sets = _add_support_points(opts, problem, mpcc, ws, it, closest, new_sets)
         new_contacts = _contacts(problem, cloud, new_sets, contact_sets, it, opts.second_contact_reach)
         grew = any(len(n) > len(o) for n, o in zip(new_contacts, contact_sets))
@@ -535,7 +563,7 @@ def solve(
                                         interrupt=interrupt, shorten_interrupted=shorten_sinking,
                                         start_elastic=start_elastic)
         helper_axis = ws.helper_axis.copy()  # the frames' tangent bases, which a solve turns
-        sqp_res = inner_solve(eps_start=sqp_res.eps if resumable else restart_eps)
+        sqp_res = inner_solve(eps_start=resume_eps if resumable else restart_eps)
         failed_outright = sqp_res.status is Status.INFEASIBLE or (
             sqp_res.status is Status.RELAXED and not sqp_res.out_of_budget)
         if resumable and grew and failed_outright and time_left():
@@ -545,6 +573,7 @@ def solve(
             status, message = sqp_res.status, f"inner solve failed: {sqp_res.message}"
             break
         it, ws = sqp_res.iterate, sqp_res.workspace
+        ended_infeasible, resume_eps = _ended_infeasible(sqp_res), sqp_res.eps
         penetration = closest.deepest_penetration(it.rotations, it.positions, exact=True)
         r = sqp_res.residuals
         logs.append(OuterIterationLog(
@@ -604,6 +633,7 @@ def solve(
             continue
         if opts.time_limit is not None and time.perf_counter() - t_start > opts.time_limit:
             timed_out = f"time limit of {opts.time_limit:g} s reached after {k} outer iterations"
+            save(k)  # a solve stopped by its time limit can go on with more time
             break
         if not grew and not starts_over:
             if ended:
@@ -613,6 +643,8 @@ def solve(
             if sqp_res.status is Status.INFEASIBLE:
                 status, message = Status.INFEASIBLE, f"inner problem locally infeasible: {sqp_res.message}"
                 break
+    else:  # the outer-iteration cap: a solve stopped by it can go on with a higher cap
+        save(max(first - 1, opts.max_outer_iterations))
     result = _result(problem, mpcc, ws, it, contact_sets, n_parts, history, logs, closest, success, status,
                      message, time.perf_counter() - t_start, cloud, n_given)
     if timed_out:
@@ -708,12 +740,15 @@ def _verified(problem, result: StocsResult, cloud, opts, object_mesh, environmen
 
 
 def solve_task(task, options: StocsOptions | None = None,
-               progress: Callable[[OuterIterationLog, int], None] | None = None) -> StocsResult:
+               progress: Callable[[OuterIterationLog, int], None] | None = None,
+               checkpoint: str | os.PathLike | None = None, resume: bool = False) -> StocsResult:
     """:func:`solve` a loaded :class:`~stocs_pin.tasks.Task` (default options: the task's
-    oracle parameters with TAMVO+SD+TS) and record its :class:`~stocs_pin.provenance.Provenance`."""
+    oracle parameters with TAMVO+SD+TS) and record its :class:`~stocs_pin.provenance.Provenance`;
+    ``checkpoint`` and ``resume`` as in :func:`solve`."""
     opts = options or stocs_options_for(task)
     result = solve(task.problem, task.points, opts, object_mesh=task.mesh,
-                   environment_parts=task.environment_parts, progress=progress)
+                   environment_parts=task.environment_parts, progress=progress,
+                   checkpoint=checkpoint, resume=resume)
     result.provenance = Provenance.of(task, opts)
     return result
 

@@ -1,0 +1,141 @@
+"""A stopped solve continues from its checkpoint to the plan the uninterrupted solve gives."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from stocs_pin.checkpoint import load_checkpoint, solve_digest
+from stocs_pin.cli import main
+from stocs_pin.stocs import solve, stocs_options_for
+from stocs_pin.tasks import load_builtin
+
+
+class Killed(Exception):
+    """Stands for a signal or a crash in the middle of a solve."""
+
+
+def _solve(task, options, **kwargs):
+    return solve(task.problem, task.points, options, object_mesh=task.mesh,
+                 environment_parts=task.environment_parts, **kwargs)
+
+
+def _assert_same_plan(a, b):
+    assert a.status == b.status and a.success == b.success
+    assert [it.sqp_iterations for it in a.iterations] == [it.sqp_iterations for it in b.iterations]
+    np.testing.assert_array_equal(a.pose_array, b.pose_array)
+    np.testing.assert_array_equal(a.twists, b.twists)
+    for x, y in zip(a.contact_indices, b.contact_indices, strict=True):
+        np.testing.assert_array_equal(x, y)
+    for x, y in zip(a.contact_forces, b.contact_forces, strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+@pytest.fixture(scope="module")
+def box_push():
+    """box_push with a QP budget of 2 per outer iteration: it then takes two outer
+    iterations, the second resuming the relaxed solve the budget stopped."""
+    task = load_builtin("box_push")
+    options = stocs_options_for(task, inner_iterations=2)
+    full = _solve(task, options)
+    assert full.outer_iterations == 2 and full.success
+    return task, options, full
+
+
+def test_a_killed_solve_resumes_to_the_same_plan(box_push, tmp_path):
+    task, options, full = box_push
+    stem = tmp_path / "run"
+    calls = []
+
+    def kill_in_the_second_iteration(log, cap):
+        calls.append(log.iteration)
+        if log.iteration == 2:
+            raise Killed
+
+    with pytest.raises(Killed):
+        _solve(task, options, checkpoint=stem, progress=kill_in_the_second_iteration)
+    state = load_checkpoint(stem, solve_digest(task.problem, task.points, options, task.mesh,
+                                               task.environment_parts))
+    assert state.completed == 1 and len(state.logs) == 1 and state.elapsed > 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.json", "run.npz"]  # no temporary left
+    resumed = _solve(task, options, checkpoint=stem, resume=True, progress=lambda log, cap: calls.append(log.iteration))
+    assert calls == [1, 2, 2]  # the resumed solve starts at the second outer iteration
+    _assert_same_plan(resumed, full)
+    assert resumed.time >= state.elapsed  # the time already spent counts
+
+
+def test_a_solve_stopped_by_its_cap_goes_on_with_a_higher_one(tmp_path):
+    task = load_builtin("box_push")
+    # One QP per outer iteration: the first inner solve ends at its budget, unconverged.
+    options = stocs_options_for(task, inner_iterations=1)
+    full = _solve(task, options)
+    assert full.outer_iterations == 2 and full.success
+    stem = tmp_path / "capped"
+    capped = _solve(task, replace(options, max_outer_iterations=1), checkpoint=stem)
+    assert capped.status == "iteration_limit" and not capped.success
+    # The cap, the time limit and verbosity may change on resuming.
+    resumed = _solve(task, replace(options, verbose=True, time_limit=600.0), checkpoint=stem, resume=True)
+    _assert_same_plan(resumed, full)
+
+
+def test_a_killed_solve_on_two_environment_parts_resumes_to_the_same_plan(tmp_path):
+    task = load_builtin("edge_wall_slide")  # floor and wall: contacts coded per part
+    assert len(task.problem.environment.contact_parts) == 2
+    options = stocs_options_for(task, inner_iterations=2)
+    full = _solve(task, options)
+    assert full.outer_iterations == 2
+    stem = tmp_path / "edge"
+
+    def kill(log, cap):
+        if log.iteration == 2:
+            raise Killed
+
+    with pytest.raises(Killed):
+        _solve(task, options, checkpoint=stem, progress=kill)
+    _assert_same_plan(_solve(task, options, checkpoint=stem, resume=True), full)
+
+
+def _checkpoint_after_one_iteration(task, options, stem):
+    def kill(log, cap):
+        if log.iteration == 2:
+            raise Killed
+
+    with pytest.raises(Killed):
+        _solve(task, options, checkpoint=stem, progress=kill)
+
+
+def test_a_checkpoint_of_another_solve_or_a_broken_one_is_refused(box_push, tmp_path):
+    task, options, _ = box_push
+    stem = tmp_path / "run"
+    _checkpoint_after_one_iteration(task, options, stem)
+    with pytest.raises(ValueError, match=r"run\.json: a checkpoint of another solve"):
+        _solve(task, replace(options, inner_iterations=3), checkpoint=stem, resume=True)
+    with pytest.raises(ValueError, match="another solve"):
+        _solve(load_builtin("box_push", seed=1), options, checkpoint=stem, resume=True)
+    with pytest.raises(ValueError, match="resume=True needs the checkpoint"):
+        _solve(task, options, resume=True)
+    with pytest.raises(FileNotFoundError, match=r"checkpoint file .*absent\.npz does not exist"):
+        _solve(task, options, checkpoint=tmp_path / "absent", resume=True)
+    summary = json.loads((tmp_path / "run.json").read_text())
+    del summary["logs"]
+    (tmp_path / "run.json").write_text(json.dumps(summary))
+    with pytest.raises(ValueError, match=r"run\.json / run\.npz: incomplete checkpoint, key 'logs' is missing"):
+        _solve(task, options, checkpoint=stem, resume=True)
+    (tmp_path / "run.json").write_text("{")
+    with pytest.raises(ValueError, match=r"run\.json: not valid JSON"):
+        _solve(task, options, checkpoint=stem, resume=True)
+
+
+def test_cli_resume_errors_are_exit_code_2(box_push, tmp_path, capsys):
+    task, options, _ = box_push
+    assert main(["solve", "box_push", "-q", "--resume"]) == 2
+    assert "--resume needs --checkpoint" in capsys.readouterr().err
+    assert main(["solve", "box_push", "-q", "--checkpoint", str(tmp_path / "none"), "--resume"]) == 2
+    assert "none.npz does not exist" in capsys.readouterr().err
+    stem = tmp_path / "api"
+    _checkpoint_after_one_iteration(task, options, stem)  # a QP budget the CLI does not use
+    assert main(["solve", "box_push", "-q", "--checkpoint", str(stem), "--resume"]) == 2
+    assert "a checkpoint of another solve" in capsys.readouterr().err
