@@ -90,7 +90,8 @@ Unknown keys or tables are errors at every level (with a "did you mean" hint).
 Checks beyond types and shapes: unit quaternions, positive mass, non-negative frictions,
 matching robot point and normal counts, robot contacts on the object's surface and pushing
 into it (:func:`_check_robot_contacts`: within ``ROBOT_CONTACT_TOLERANCE`` = 1 mm of the
-mesh, normals into the object; for a point cloud, within two cloud spacings and not
+mesh, normals into the object and within ``ROBOT_NORMAL_TOLERANCE`` = 5 deg of its normal
+cone; for a point cloud, within two cloud spacings and not
 tangent), existing files, start and goal positions inside
 ``[bounds] position``, and start and goal poses that do not penetrate the environment: the
 environment's signed distance on the object's point cloud at the pose (the grid as broad
@@ -167,6 +168,15 @@ TASKS_DIR = MODELS_DIR / "tasks"
 MIN_PENETRATION_TOLERANCE = 1e-6
 #: Largest distance of a robot contact point from the object's mesh surface, m.
 ROBOT_CONTACT_TOLERANCE = 1e-3
+#: Largest angle between a robot contact's normal and the object's inward normal cone at
+#: its point, rad (5 deg): a face's normal, or on an edge or vertex any direction between its
+#: faces' normals (:func:`~stocs_pin.paper.stand_ins.normal_cone_deviation`). The robot's
+#: friction pyramid is built about the given normal, so a normal tilted against the surface
+#: lets its forces leave the true friction cone by that angle (box_wall_slide's first patch
+#: pushed at 45 deg through a flat face with friction 0.1, 2.4 N outside the cone about the
+#: face's normal). 5 deg passes the facet tilt of tessellated curved surfaces and rejects
+#: modelling errors; every built-in task is at 0.
+ROBOT_NORMAL_TOLERANCE = np.radians(5.0)
 #: For a point-cloud object, a robot contact point may be this many cloud spacings (the
 #: median nearest-neighbour distance of the cloud) from its nearest cloud point.
 ROBOT_CONTACT_SPACINGS = 2.0
@@ -821,8 +831,10 @@ def _check_robot_contacts(label: str, robot: RobotContact, mesh: TriangleMesh | 
     """Robot contacts must lie on the object's surface and push into it.
 
     Mesh object: each contact point within ``ROBOT_CONTACT_TOLERANCE`` of the mesh surface,
-    and its normal with a negative dot product with the outward normal of the closest face
-    (the robot pushes into the object). Point-cloud object (no surface orientation is
+    its normal with a negative dot product with the outward normal of the closest face
+    (the robot pushes into the object), and within ``ROBOT_NORMAL_TOLERANCE`` of the
+    inward normal cone there (a face's normal; between the faces' normals on an edge or a
+    vertex). Point-cloud object (no surface orientation is
     known): each point within ``ROBOT_CONTACT_SPACINGS`` cloud spacings of its nearest
     cloud point, and its normal not tangent to the cloud there (|n . local normal| >=
     cos 60 deg, the local normal being the principal axis of least variance of the 16
@@ -830,9 +842,10 @@ def _check_robot_contacts(label: str, robot: RobotContact, mesh: TriangleMesh | 
     """
     if mesh is not None:
         # Exact closest points on all faces, vectorised (one helper for the whole package).
-        from .paper import closest_points_on_mesh
+        from .paper.stand_ins import closest_points_on_mesh, normal_cone_deviation
 
         _, _, distance, face_normal = closest_points_on_mesh(mesh, robot.points)
+        tilt = normal_cone_deviation(mesh, robot.points, -robot.normals)
         for j in range(robot.n_points):  # a handful of contacts
             where = f"{label}: [robot] contact {j + 1} (point {robot.points[j].round(6).tolist()})"
             if not distance[j] <= ROBOT_CONTACT_TOLERANCE:
@@ -841,6 +854,12 @@ def _check_robot_contacts(label: str, robot: RobotContact, mesh: TriangleMesh | 
             if not robot.normals[j] @ face_normal[j] < 0.0:
                 raise TaskError(f"{where} normal {robot.normals[j].round(6).tolist()} does not point into "
                                 f"the object (outward surface normal there {face_normal[j].round(6).tolist()})")
+            if not tilt[j] <= ROBOT_NORMAL_TOLERANCE:
+                raise TaskError(
+                    f"{where} normal {robot.normals[j].round(6).tolist()} is {np.degrees(tilt[j]):.1f} deg from the "
+                    f"object's inward surface normal there ({(-face_normal[j]).round(6).tolist()}; allowed "
+                    f"{np.degrees(ROBOT_NORMAL_TOLERANCE):g} deg): a push tilted against the surface needs its "
+                    f"friction, so give the surface normal, or put the contact on an edge whose faces bracket it")
         return
     from scipy.spatial import cKDTree
 

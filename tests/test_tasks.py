@@ -356,6 +356,28 @@ def test_point_cloud_object(tmp_path):
     assert task.problem.body.size == pytest.approx(np.linalg.norm(np.ptp(cloud, axis=0)))
 
 
+def test_robot_normals_must_lie_in_the_surface_normal_cone(tmp_path):
+    """A face takes its own normal (within 5 deg); an edge any direction between its two
+    faces' normals; a vertex any direction between its three."""
+    data = base_task()
+    cases = {
+        "face, 3 deg": ([[-0.025, 0.0, 0.0]], [[np.cos(np.radians(3)), np.sin(np.radians(3)), 0.0]], True),
+        "face, 6 deg": ([[-0.025, 0.0, 0.0]], [[np.cos(np.radians(6)), np.sin(np.radians(6)), 0.0]], False),
+        "edge, bisector": ([[-0.025, -0.025, 0.0]], [[1.0, 1.0, 0.0]], True),
+        "edge, along one face": ([[-0.025, -0.025, 0.0]], [[1.0, 0.0, 0.0]], True),
+        "edge, beyond its faces": ([[-0.025, -0.025, 0.0]], [[1.0, -0.2, 0.0]], False),
+        "vertex, diagonal": ([[-0.025, -0.025, 0.025]], [[1.0, 1.0, -1.0]], True),
+    }
+    for name, (points, normals, accepted) in cases.items():
+        data["robot"]["points"], data["robot"]["normals"] = points, normals
+        path = write(tmp_path, data)
+        if accepted:
+            load_task(path)
+        else:
+            with pytest.raises(TaskError, match="deg from the object's inward surface normal"):
+                load_task(path)
+
+
 def test_robot_contacts_of_a_point_cloud_object_are_validated(tmp_path):
     _, data = cloud_object_task(tmp_path, [0.0, 0.0, 0.0])
     load_task(write(tmp_path, data, "cloud.toml"))  # on the -x face, pushing +x: fine
@@ -447,6 +469,7 @@ BAD = {
     "zero robot normal": ([(("robot", "normals"), [[1, 0, 0], [0, 0, 0]])], r"\[robot\] normals must be non-zero vectors \(row 2\)"),
     "robot contact off the object": ([(("robot", "points"), [[-0.025, 0.0, 0.0], [-0.5, 0.01, 0.0]])], r"\[robot\] contact 2 \(point \[-0\.5, 0\.01, 0\.0\]\) is 475\.000 mm from the object's surface \(allowed 1 mm\)"),
     "robot normal pointing out": ([(("robot", "normals"), [[1, 0, 0], [-1, 0, 0]])], r"\[robot\] contact 2 .* normal \[-1\.0, 0\.0, 0\.0\] does not point into the object"),
+    "robot normal tilted on a face": ([(("robot", "normals"), [[1, 0, 0], [1, 1, 0]])], r"\[robot\] contact 2 \(point \[-0\.025, 0\.01, 0\.0\]\) normal \[0\.707107, 0\.707107, 0\.0\] is 45\.0 deg from the object's inward surface normal there \(\[1\.0, -0\.0, -0\.0\]; allowed 5 deg\)"),
     "missing mesh file": ([(("object", "mesh"), "nope/missing.obj")], r"\[object\] mesh file 'nope/missing\.obj' not found"),
     "missing env mesh": ([(("environment", 0), {"type": "mesh", "mesh": "gone.obj"})], r"\[\[environment\]\] #1 \(mesh\) mesh file 'gone\.obj' not found"),
     "mesh and points": ([(("object", "points"), "cloud.npy")], r"\[object\] needs exactly one of mesh"),

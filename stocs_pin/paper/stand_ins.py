@@ -102,15 +102,13 @@ STAND_INS = {
 #: Gauss-Newton projections of a stand-in's penetrating vertices onto the environment.
 FLATTEN_ITERATIONS = 5
 # =========================================================================== geometry helpers
-def closest_points_on_mesh(mesh: TriangleMesh, points: np.ndarray):
-    """Closest surface points of ``mesh`` to a few query ``points`` (k, 3), exactly.
+def _closest_on_each_face(mesh: TriangleMesh, points: np.ndarray):
+    """For each of a few query ``points`` (k, 3) and every face of ``mesh``, the closest point
+    of the face and its squared distance: ``(closest (k, m, 3), d2 (k, m))``.
 
-    Vectorised over all faces (and the k points, which are meant to be few, e.g. robot
-    contacts): for each face the closest point is the projection onto its plane when that
-    falls inside the triangle, else the closest point on one of its three edges.
-
-    Returns:
-        ``(closest (k, 3), face index (k,), distance (k,), outward face normal (k, 3))``.
+    Vectorised over all faces (and the k points): the closest point is the projection onto
+    the face's plane when that falls inside the triangle, else the closest point on one of
+    its three edges.
     """
     p = np.atleast_2d(np.asarray(points, dtype=np.float64))
     tri = mesh.triangles  # (m, 3, 3)
@@ -137,9 +135,46 @@ def closest_points_on_mesh(mesh: TriangleMesh, points: np.ndarray):
         closer = d2 < best_d2
         best = np.where(closer[..., None], qe, best)
         best_d2 = np.where(closer, d2, best_d2)
+    return best, best_d2
+
+
+def closest_points_on_mesh(mesh: TriangleMesh, points: np.ndarray):
+    """Closest surface points of ``mesh`` to a few query ``points`` (k, 3), exactly
+    (:func:`_closest_on_each_face`, then the nearest face).
+
+    Returns:
+        ``(closest (k, 3), face index (k,), distance (k,), outward face normal (k, 3))``.
+    """
+    best, best_d2 = _closest_on_each_face(mesh, points)
     face = np.argmin(best_d2, axis=1)
-    rows = np.arange(len(p))
+    rows = np.arange(len(best))
     return best[rows, face], face, np.sqrt(best_d2[rows, face]), mesh.face_normals[face]
+
+
+def normal_cone_deviation(mesh: TriangleMesh, points: np.ndarray, directions: np.ndarray,
+                          band: float = 1e-6) -> np.ndarray:
+    """Angle (rad) from each unit ``direction`` to the mesh's outward normal cone at the
+    surface point closest to each of a few ``points``; 0 when the direction lies in it.
+
+    The cone is spanned by the outward normals of the faces within ``band`` (m) of the
+    nearest one: a face's own normal inside it, the arc between two faces' normals on an
+    edge, the normals around a vertex. The direction's angle to the cone is its angle to
+    its projection onto it (a non-negative least-squares fit by those normals).
+    """
+    from scipy.optimize import nnls
+
+    _, d2 = _closest_on_each_face(mesh, points)
+    distance = np.sqrt(d2)
+    near = distance <= distance.min(axis=1, keepdims=True) + band
+    directions = np.atleast_2d(np.asarray(directions, dtype=np.float64))
+    out = np.empty(len(directions))
+    for j, d in enumerate(directions):  # a few robot contacts
+        normals = mesh.face_normals[near[j]]
+        weights, _ = nnls(normals.T, d / np.linalg.norm(d))
+        closest = normals.T @ weights
+        size = np.linalg.norm(closest)
+        out[j] = np.pi if size == 0.0 else float(np.arccos(np.clip(closest @ d / (size * np.linalg.norm(d)), -1, 1)))
+    return out
 
 
 def _rest_shift(sdf: SignedDistanceField, points: np.ndarray, pose: pin.SE3) -> np.ndarray:
