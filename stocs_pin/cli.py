@@ -55,7 +55,7 @@ def _solve(args) -> int:
     from .stocs import solve_task, stocs_options_for
 
     if args.resume and args.checkpoint is None:
-        raise ValueError("--resume needs --checkpoint STEM, the checkpoint to continue from")
+        raise ValueError("--resume needs --checkpoint FILE, the checkpoint to continue from")
     task = _load_task(args.task, seed=args.seed)
     limits = {"time_limit": args.time_limit}
     if args.max_outer is not None:
@@ -388,11 +388,12 @@ def build_parser() -> argparse.ArgumentParser:
     sol.add_argument("--seed", type=_nonnegative_int, default=None, metavar="N",
                      help="point-cloud sampling seed, replacing the task file's [object] seed "
                           "(mesh objects only; default: the file's, else 0)")
-    sol.add_argument("--checkpoint", type=Path, default=None, metavar="STEM",
-                     help="write the solve's state to STEM.npz / STEM.json after every outer "
-                          "iteration (atomically), so that a stopped solve can be continued")
+    sol.add_argument("--checkpoint", type=Path, default=None, metavar="FILE",
+                     help="write the solve's state to FILE (.npz appended unless given) before each "
+                          "outer iteration after the first, atomically, so that a stopped solve can "
+                          "be continued")
     sol.add_argument("--resume", action="store_true",
-                     help="continue the solve saved in --checkpoint STEM (the same task, seed and "
+                     help="continue the solve saved in --checkpoint FILE (the same task, seed and "
                           "oracle; --time-limit counts the time already spent)")
     _add_robot_flags(sol, in_solve=True)
     sol.set_defaults(func=_solve)

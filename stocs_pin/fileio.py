@@ -24,6 +24,8 @@ def atomic_write(path: str | os.PathLike, writer) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             writer(f)
+            f.flush()
+            os.fsync(f.fileno())  # on disk before it takes the name (a power cut, not only a kill)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -32,11 +34,12 @@ def atomic_write(path: str | os.PathLike, writer) -> None:
 
 
 def pair_paths(path: str | os.PathLike) -> tuple[Path, Path]:
-    """``(stem.npz, stem.json)`` for a stem or either file of the pair."""
+    """``(stem.npz, stem.json)`` for a stem or either file of the pair (a stem may hold dots:
+    ``run.seed1`` gives ``run.seed1.npz``)."""
     base = Path(path)
     if base.suffix in (".npz", ".json"):
         base = base.with_suffix("")
-    return base.with_suffix(".npz"), base.with_suffix(".json")
+    return base.with_name(base.name + ".npz"), base.with_name(base.name + ".json")
 
 
 def save_pair(path: str | os.PathLike, arrays: dict, summary: dict) -> tuple[Path, Path]:
@@ -107,3 +110,22 @@ def unpack_ragged(name: str, arrays) -> list:
     flat, lengths = arrays[f"{name}_flat"], arrays[f"{name}_lengths"]
     ends = np.cumsum(lengths)
     return [flat[e - n : e] for n, e in zip(lengths, ends)]
+
+
+def pack_nested(name: str, groups) -> dict:
+    """A list of lists of arrays (per outer iteration, per time step) as :func:`pack_ragged`
+    of all arrays in order plus ``name_steps`` (int64), the length of each list."""
+    import numpy as np
+
+    out = pack_ragged(name, [a for group in groups for a in group])
+    out[f"{name}_steps"] = np.array([len(group) for group in groups], dtype=np.int64)
+    return out
+
+
+def unpack_nested(name: str, arrays) -> list:
+    """The list of lists that :func:`pack_nested` stored under ``name`` in ``arrays``."""
+    import numpy as np
+
+    flat = unpack_ragged(name, arrays)
+    bounds = np.concatenate([[0], np.cumsum(arrays[f"{name}_steps"])]).astype(np.int64)
+    return [flat[a:b] for a, b in zip(bounds[:-1], bounds[1:])]

@@ -41,7 +41,7 @@ import numpy as np
 import pinocchio as pin
 
 from .checkpoint import LoopState, load_checkpoint, save_checkpoint, solve_digest
-from .fileio import load_pair, pack_ragged, save_pair, unpack_ragged
+from .fileio import load_pair, pack_nested, pack_ragged, save_pair, unpack_nested, unpack_ragged
 from .mpcc import InnerMPCC, Iterate
 from .oracle import ClosestPoints, OracleOptions, select, support_points
 from .problem import TrajectoryProblem
@@ -337,9 +337,7 @@ class StocsResult:
             arrays.update(pack_ragged("contact_parts", self.contact_parts))
         arrays.update(pack_ragged("contact_points", self.contact_points, width=3))
         arrays.update(pack_ragged("contact_forces", self.contact_forces, width=3))
-        flat_hist = [idx for outer in self.index_history for idx in outer]
-        arrays.update(pack_ragged("index_history", flat_hist))
-        arrays["index_history_steps"] = np.array([len(o) for o in self.index_history], dtype=np.int64)
+        arrays.update(pack_nested("index_history", self.index_history))
         return save_pair(path, arrays, self.summary())
 
     @classmethod
@@ -359,11 +357,7 @@ class StocsResult:
 
     @classmethod
     def _from_parts(cls, summary: dict, d: dict, json_path: Path) -> StocsResult:
-        hist_flat = unpack_ragged("index_history", d)
-        hist, pos = [], 0
-        for n in d["index_history_steps"]:
-            hist.append(hist_flat[pos : pos + n])
-            pos += n
+        hist = unpack_nested("index_history", d)
         iterations = []
         for it in summary["iterations"]:
             it = dict(it)
@@ -438,15 +432,17 @@ def solve(
             with both, the check includes the exact Coal mesh-level penetration.
         progress: called after each outer iteration with its log and the iteration cap
             (e.g. :func:`stocs_pin.progress.solve_progress`, a progress bar).
-        checkpoint: a file stem: the loop's state is written to ``checkpoint.npz`` and
-            ``checkpoint.json`` (atomically, no pickle) before every outer iteration after
-            the first, and when the time limit or the outer-iteration cap stops the loop
-            (:mod:`stocs_pin.checkpoint`).
+        checkpoint: a file (``.npz`` appended unless it ends so): the loop's state is
+            written there (one NumPy archive, replaced atomically, no pickle) before every
+            outer iteration after the first, and when the time limit stops the loop or the
+            outer-iteration cap ends it unfinished (:mod:`stocs_pin.checkpoint`).
         resume: continue from ``checkpoint``, which must exist and be of this solve (the
             same problem, cloud, mesh, parts and options; the time limit, which counts the
             time already spent, and the outer-iteration cap may differ). A solve killed
             and resumed gives the result of the uninterrupted one; a solve stopped by its
-            limits goes on from where they stopped it.
+            limits goes on from where they stopped it. (Under a cap, the last outer
+            iteration takes a relaxed inner solve as the answer and the loop ends there,
+            so a capped solve that stopped that way has no checkpoint of its last step.)
     """
     opts = options or StocsOptions()
     cloud = np.ascontiguousarray(cloud, dtype=np.float64)
@@ -495,7 +491,7 @@ def solve(
     timed_out = None
     # What the next outer iteration needs of the last inner solve: whether it ended at an
     # infeasible linearisation, and whether (and at which eps) a relaxed solve may resume.
-    ended_infeasible, resumable, resume_eps = False, False, None
+    ended_infeasible, may_resume, resume_eps = False, False, None
     restart_eps, restarted_at = None, 0  # tight restart: where the homotopies start, and when
     first = 1
     if state is not None:
@@ -506,7 +502,7 @@ def solve(
         it = Iterate(state.positions.copy(), state.rotations.copy(), state.values.copy())
         mpcc.refresh_frames(ws, it)
         history, logs = state.history, state.logs
-        ended_infeasible, resumable, resume_eps = state.ended_infeasible, state.resumable, state.resume_eps
+        ended_infeasible, may_resume, resume_eps = state.ended_infeasible, state.may_resume, state.resume_eps
         restart_eps, restarted_at = state.restart_eps, state.restarted_at
         first = state.completed + 1
     # Where the environment's gradient is reliable at any depth (the half-space), a sinking
@@ -524,7 +520,7 @@ def solve(
             save_checkpoint(checkpoint, LoopState(
                 completed, time.perf_counter() - t_start, cloud, index_sets, contact_sets, it.positions,
                 it.rotations, it.values, ws.helper_axis, ws.fixed_zero, ws.face_normals, history, logs,
-                ended_infeasible, resumable, resume_eps, restart_eps, restarted_at), digest)
+                ended_infeasible, may_resume, resume_eps, restart_eps, restarted_at), digest)
 
     for k in range(first, opts.max_outer_iterations + 1):
         if k > first:
@@ -563,6 +559,8 @@ def solve(
                                         interrupt=interrupt, shorten_interrupted=shorten_sinking,
                                         start_elastic=start_elastic)
         helper_axis = ws.helper_axis.copy()  # the frames' tangent bases, which a solve turns
+        # (At the top of an iteration k <= the cap, so the cap's last-iteration rule is moot.)
+        resumable = may_resume
         sqp_res = inner_solve(eps_start=resume_eps if resumable else restart_eps)
         failed_outright = sqp_res.status is Status.INFEASIBLE or (
             sqp_res.status is Status.RELAXED and not sqp_res.out_of_budget)
@@ -588,9 +586,11 @@ def solve(
             e = logs[-1]
             log.info("%5d %8.2f %5d %10.2e %10.2e %10.2e %7.2fs", k, e.index_points, e.sqp_iterations,
                      e.penetration, e.complementarity, e.balance, e.time)
-        # Resumable: stopped by the budget, with more QPs and outer iterations to come.
-        resumable = (sqp_res.status is Status.RELAXED and sqp_res.out_of_budget and opts.resume_relaxed
-                     and opts.inner_iterations_growth > 0 and k < opts.max_outer_iterations)
+        # Resumable: stopped by the budget, with more QPs and outer iterations to come (at the
+        # cap's last iteration a relaxed solve is the answer).
+        may_resume = (sqp_res.status is Status.RELAXED and sqp_res.out_of_budget and opts.resume_relaxed
+                      and opts.inner_iterations_growth > 0)
+        resumable = may_resume and k < opts.max_outer_iterations
         ended = sqp_res.ended_near_solution or (sqp_res.status is Status.RELAXED and not resumable)
         if ended and penetration <= opts.penetration_tolerance:
             added = refine.deepest(it) if refine is not None else {}

@@ -857,9 +857,10 @@ def _check_robot_contacts(label: str, robot: RobotContact, mesh: TriangleMesh | 
             if not tilt[j] <= ROBOT_NORMAL_TOLERANCE:
                 raise TaskError(
                     f"{where} normal {robot.normals[j].round(6).tolist()} is {np.degrees(tilt[j]):.1f} deg from the "
-                    f"object's inward surface normal there ({(-face_normal[j]).round(6).tolist()}; allowed "
-                    f"{np.degrees(ROBOT_NORMAL_TOLERANCE):g} deg): a push tilted against the surface needs its "
-                    f"friction, so give the surface normal, or put the contact on an edge whose faces bracket it")
+                    f"object's inward normal cone there (nearest face's inward normal "
+                    f"{(0.0 - face_normal[j]).round(6).tolist()}; allowed {np.degrees(ROBOT_NORMAL_TOLERANCE):g} deg): "
+                    f"a push tilted against the surface needs its friction, so give the surface normal, or put "
+                    f"the contact on an edge whose faces bracket it")
         return
     from scipy.spatial import cKDTree
 

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from stocs_pin.checkpoint import load_checkpoint, solve_digest
+from stocs_pin.checkpoint import checkpoint_path, load_checkpoint, solve_digest
 from stocs_pin.cli import main
 from stocs_pin.stocs import solve, stocs_options_for
 from stocs_pin.tasks import load_builtin
@@ -60,7 +61,7 @@ def test_a_killed_solve_resumes_to_the_same_plan(box_push, tmp_path):
     state = load_checkpoint(stem, solve_digest(task.problem, task.points, options, task.mesh,
                                                task.environment_parts))
     assert state.completed == 1 and len(state.logs) == 1 and state.elapsed > 0
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.json", "run.npz"]  # no temporary left
+    assert [p.name for p in tmp_path.iterdir()] == ["run.npz"]  # one file, no temporary left
     resumed = _solve(task, options, checkpoint=stem, resume=True, progress=lambda log, cap: calls.append(log.iteration))
     assert calls == [1, 2, 2]  # the resumed solve starts at the second outer iteration
     _assert_same_plan(resumed, full)
@@ -111,7 +112,7 @@ def test_a_checkpoint_of_another_solve_or_a_broken_one_is_refused(box_push, tmp_
     task, options, _ = box_push
     stem = tmp_path / "run"
     _checkpoint_after_one_iteration(task, options, stem)
-    with pytest.raises(ValueError, match=r"run\.json: a checkpoint of another solve"):
+    with pytest.raises(ValueError, match=r"run\.npz: a checkpoint of another solve"):
         _solve(task, replace(options, inner_iterations=3), checkpoint=stem, resume=True)
     with pytest.raises(ValueError, match="another solve"):
         _solve(load_builtin("box_push", seed=1), options, checkpoint=stem, resume=True)
@@ -119,14 +120,46 @@ def test_a_checkpoint_of_another_solve_or_a_broken_one_is_refused(box_push, tmp_
         _solve(task, options, resume=True)
     with pytest.raises(FileNotFoundError, match=r"checkpoint file .*absent\.npz does not exist"):
         _solve(task, options, checkpoint=tmp_path / "absent", resume=True)
-    summary = json.loads((tmp_path / "run.json").read_text())
-    del summary["logs"]
-    (tmp_path / "run.json").write_text(json.dumps(summary))
-    with pytest.raises(ValueError, match=r"run\.json / run\.npz: incomplete checkpoint, key 'logs' is missing"):
+    file = tmp_path / "run.npz"
+    with np.load(file) as data:
+        good = {k: data[k] for k in data.files}
+
+    def rewrite(**changes):
+        arrays, summary = dict(good), json.loads(good["summary_json"].tobytes().decode())
+        for key, value in changes.items():
+            if value is None:
+                summary.pop(key)
+            else:
+                summary[key] = value
+        arrays["summary_json"] = np.frombuffer(json.dumps(summary).encode(), dtype=np.uint8)
+        np.savez(file, **arrays)
+
+    rewrite(logs=None)
+    with pytest.raises(ValueError, match=r"run\.npz: incomplete checkpoint, key 'logs' is missing"):
         _solve(task, options, checkpoint=stem, resume=True)
-    (tmp_path / "run.json").write_text("{")
-    with pytest.raises(ValueError, match=r"run\.json: not valid JSON"):
+    rewrite(completed=2)  # state of one iteration claiming two
+    with pytest.raises(ValueError, match=r"run\.npz: inconsistent checkpoint \(after 2 outer iterations: 1 logs"):
         _solve(task, options, checkpoint=stem, resume=True)
+    rewrite(version="0.0.1")
+    with pytest.raises(ValueError, match=r"run\.npz: written by stocs_pin 0\.0\.1"):
+        _solve(task, options, checkpoint=stem, resume=True)
+    file.write_bytes(b"not an archive")
+    with pytest.raises(ValueError, match=r"run\.npz: not a readable checkpoint"):
+        _solve(task, options, checkpoint=stem, resume=True)
+
+
+def test_checkpoint_names_and_digest():
+    assert checkpoint_path("out/run") == checkpoint_path("out/run.npz") == Path("out/run.npz")
+    assert checkpoint_path("out/run.seed1") == Path("out/run.seed1.npz")  # a dot is not a suffix to drop
+    task = load_builtin("box_push")
+    options = stocs_options_for(task)
+
+    def digest(problem=task.problem, opts=options):
+        return solve_digest(problem, task.points, opts, task.mesh, task.environment_parts)
+
+    assert digest() == digest(opts=replace(options, time_limit=5.0, max_outer_iterations=3, verbose=True))
+    assert digest() != digest(opts=replace(options, inner_iterations=3))
+    assert digest() != digest(problem=replace(task.problem, robot_force_limit=np.full(task.problem.n_steps, 5.0)))
 
 
 def test_cli_resume_errors_are_exit_code_2(box_push, tmp_path, capsys):
@@ -134,7 +167,7 @@ def test_cli_resume_errors_are_exit_code_2(box_push, tmp_path, capsys):
     assert main(["solve", "box_push", "-q", "--resume"]) == 2
     assert "--resume needs --checkpoint" in capsys.readouterr().err
     assert main(["solve", "box_push", "-q", "--checkpoint", str(tmp_path / "none"), "--resume"]) == 2
-    assert "none.npz does not exist" in capsys.readouterr().err
+    assert "checkpoint file " in capsys.readouterr().err
     stem = tmp_path / "api"
     _checkpoint_after_one_iteration(task, options, stem)  # a QP budget the CLI does not use
     assert main(["solve", "box_push", "-q", "--checkpoint", str(stem), "--resume"]) == 2

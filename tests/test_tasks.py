@@ -367,14 +367,23 @@ def test_robot_normals_must_lie_in_the_surface_normal_cone(tmp_path):
         "edge, along one face": ([[-0.025, -0.025, 0.0]], [[1.0, 0.0, 0.0]], True),
         "edge, beyond its faces": ([[-0.025, -0.025, 0.0]], [[1.0, -0.2, 0.0]], False),
         "vertex, diagonal": ([[-0.025, -0.025, 0.025]], [[1.0, 1.0, -1.0]], True),
+        "50 um beside an edge, bisector": ([[-0.025, -0.02495, 0.0]], [[1.0, 1.0, 0.0]], True),
+        "1 mm beside an edge, bisector": ([[-0.025, -0.024, 0.0]], [[1.0, 1.0, 0.0]], False),
     }
+    from stocs_pin.paper.stand_ins import normal_cone_deviation
+
+    box = load_builtin("box_push").mesh
+    # A direction 90 deg or more outside the cone has no projection onto it: pi.
+    assert normal_cone_deviation(box, [[-0.025, 0.0, 0.0]], [[1.0, 0.0, 0.0]])[0] == pytest.approx(np.pi)
+    with pytest.raises(ValueError, match="must both be"):
+        normal_cone_deviation(box, [[-0.025, 0.0, 0.0]] * 2, [[-1.0, 0.0, 0.0]])
     for name, (points, normals, accepted) in cases.items():
         data["robot"]["points"], data["robot"]["normals"] = points, normals
         path = write(tmp_path, data)
         if accepted:
             load_task(path)
         else:
-            with pytest.raises(TaskError, match="deg from the object's inward surface normal"):
+            with pytest.raises(TaskError, match="deg from the object's inward normal cone"):
                 load_task(path)
 
 
@@ -469,7 +478,7 @@ BAD = {
     "zero robot normal": ([(("robot", "normals"), [[1, 0, 0], [0, 0, 0]])], r"\[robot\] normals must be non-zero vectors \(row 2\)"),
     "robot contact off the object": ([(("robot", "points"), [[-0.025, 0.0, 0.0], [-0.5, 0.01, 0.0]])], r"\[robot\] contact 2 \(point \[-0\.5, 0\.01, 0\.0\]\) is 475\.000 mm from the object's surface \(allowed 1 mm\)"),
     "robot normal pointing out": ([(("robot", "normals"), [[1, 0, 0], [-1, 0, 0]])], r"\[robot\] contact 2 .* normal \[-1\.0, 0\.0, 0\.0\] does not point into the object"),
-    "robot normal tilted on a face": ([(("robot", "normals"), [[1, 0, 0], [1, 1, 0]])], r"\[robot\] contact 2 \(point \[-0\.025, 0\.01, 0\.0\]\) normal \[0\.707107, 0\.707107, 0\.0\] is 45\.0 deg from the object's inward surface normal there \(\[1\.0, -0\.0, -0\.0\]; allowed 5 deg\)"),
+    "robot normal tilted on a face": ([(("robot", "normals"), [[1, 0, 0], [1, 1, 0]])], r"\[robot\] contact 2 \(point \[-0\.025, 0\.01, 0\.0\]\) normal \[0\.707107, 0\.707107, 0\.0\] is 45\.0 deg from the object's inward normal cone there \(nearest face's inward normal \[1\.0, 0\.0, 0\.0\]; allowed 5 deg\)"),
     "missing mesh file": ([(("object", "mesh"), "nope/missing.obj")], r"\[object\] mesh file 'nope/missing\.obj' not found"),
     "missing env mesh": ([(("environment", 0), {"type": "mesh", "mesh": "gone.obj"})], r"\[\[environment\]\] #1 \(mesh\) mesh file 'gone\.obj' not found"),
     "mesh and points": ([(("object", "points"), "cloud.npy")], r"\[object\] needs exactly one of mesh"),

@@ -151,29 +151,40 @@ def closest_points_on_mesh(mesh: TriangleMesh, points: np.ndarray):
     return best[rows, face], face, np.sqrt(best_d2[rows, face]), mesh.face_normals[face]
 
 
+#: Faces within this distance of a contact's closest surface point span its normal cone in
+#: :func:`normal_cone_deviation`, m: a contact given "on an edge" up to 0.1 mm off it still
+#: takes the edge's cone (a pad pressed on an edge touches both faces' rims).
+NORMAL_CONE_BAND = 1e-4
+
+
 def normal_cone_deviation(mesh: TriangleMesh, points: np.ndarray, directions: np.ndarray,
-                          band: float = 1e-6) -> np.ndarray:
+                          band: float = NORMAL_CONE_BAND) -> np.ndarray:
     """Angle (rad) from each unit ``direction`` to the mesh's outward normal cone at the
     surface point closest to each of a few ``points``; 0 when the direction lies in it.
 
-    The cone is spanned by the outward normals of the faces within ``band`` (m) of the
-    nearest one: a face's own normal inside it, the arc between two faces' normals on an
+    The cone is spanned by the outward normals of the faces within ``band`` (m) of that
+    surface point: a face's own normal inside it, the arc between two faces' normals on an
     edge, the normals around a vertex. The direction's angle to the cone is its angle to
-    its projection onto it (a non-negative least-squares fit by those normals).
+    its projection onto it (a non-negative least-squares fit by those normals); a
+    direction at 90 deg or more from every normal of the cone projects to 0 and gets pi.
     """
     from scipy.optimize import nnls
 
-    _, d2 = _closest_on_each_face(mesh, points)
-    distance = np.sqrt(d2)
-    near = distance <= distance.min(axis=1, keepdims=True) + band
+    points = np.atleast_2d(np.asarray(points, dtype=np.float64))
     directions = np.atleast_2d(np.asarray(directions, dtype=np.float64))
+    if points.shape != directions.shape or points.shape[1] != 3:
+        raise ValueError(f"points {points.shape} and directions {directions.shape} must both be (k, 3)")
+    surface, _, _, _ = closest_points_on_mesh(mesh, points)
+    _, d2 = _closest_on_each_face(mesh, surface)
+    near = np.sqrt(d2) <= band
     out = np.empty(len(directions))
     for j, d in enumerate(directions):  # a few robot contacts
+        d = d / np.linalg.norm(d)
         normals = mesh.face_normals[near[j]]
-        weights, _ = nnls(normals.T, d / np.linalg.norm(d))
+        weights, _ = nnls(normals.T, d)
         closest = normals.T @ weights
         size = np.linalg.norm(closest)
-        out[j] = np.pi if size == 0.0 else float(np.arccos(np.clip(closest @ d / (size * np.linalg.norm(d)), -1, 1)))
+        out[j] = np.pi if size == 0.0 else float(np.arccos(np.clip(closest @ d / size, -1.0, 1.0)))
     return out
 
 
