@@ -172,3 +172,30 @@ def test_cli_resume_errors_are_exit_code_2(box_push, tmp_path, capsys):
     _checkpoint_after_one_iteration(task, options, stem)  # a QP budget the CLI does not use
     assert main(["solve", "box_push", "-q", "--checkpoint", str(stem), "--resume"]) == 2
     assert "a checkpoint of another solve" in capsys.readouterr().err
+
+
+def test_a_killed_solve_resumes_after_a_tight_restart(paper_models, tmp_path):
+    """plane_drug's first inner solve ends relaxed, and the loop starts the homotopy again
+    from the interpolated poses (StocsOptions.tight_restart): killed in the outer iteration
+    after that restart, the solve resumes to the uninterrupted plan."""
+    from stocs_pin.oracle import OracleKind
+    from stocs_pin.paper.mapping import load_paper_tasks
+
+    drug = load_paper_tasks(paper_models, names=["plane_drug"])["plane_drug"]
+    options = drug.stocs_options(OracleKind.TAMVO_SD_TS)
+    kw = dict(object_mesh=drug.task.mesh, environment_parts=drug.task.environment_parts)
+    full = solve(drug.problem, drug.points, options, **kw)
+    assert full.success and full.outer_iterations >= 3
+    assert full.iterations[0].sqp_status == "relaxed"  # the restart follows it
+    stem = tmp_path / "drug"
+
+    def kill(log, cap):
+        if log.iteration == 2:
+            raise Killed
+
+    with pytest.raises(Killed):
+        solve(drug.problem, drug.points, options, checkpoint=stem, progress=kill, **kw)
+    state = load_checkpoint(stem, solve_digest(drug.problem, drug.points, options, drug.task.mesh,
+                                               drug.task.environment_parts))
+    assert state.completed == 1 and state.restart_eps is not None and state.restarted_at == 2
+    _assert_same_plan(solve(drug.problem, drug.points, options, checkpoint=stem, resume=True, **kw), full)
