@@ -199,3 +199,32 @@ def test_a_killed_solve_resumes_after_a_tight_restart(paper_models, tmp_path):
                                                drug.task.environment_parts))
     assert state.completed == 1 and state.restart_eps is not None and state.restarted_at == 2
     _assert_same_plan(solve(drug.problem, drug.points, options, checkpoint=stem, resume=True, **kw), full)
+
+
+def test_a_killed_solve_resumes_after_a_mesh_refinement(tmp_path):
+    """box_pivot with a sparse 15 mm cloud: after the first outer iteration, surface samples
+    between its points sink, join the cloud and the index sets (the mesh refinement), and
+    the loop goes on; killed in the next iteration, the solve resumes with the grown cloud
+    to the uninterrupted plan."""
+    from stocs_pin.geometry.pointcloud import sample_surface
+    from stocs_pin.touch import touch_vertices
+
+    task = load_builtin("box_pivot")
+    sparse = sample_surface(task.mesh, 0.015, seed=3)
+    options = stocs_options_for(task)
+    kw = dict(object_mesh=task.mesh, environment_parts=task.environment_parts)
+    full = solve(task.problem, sparse, options, **kw)
+    assert full.success and full.outer_iterations >= 3
+    stem = tmp_path / "pivot"
+
+    def kill(log, cap):
+        if log.iteration == 2:
+            raise Killed
+
+    with pytest.raises(Killed):
+        solve(task.problem, sparse, options, checkpoint=stem, progress=kill, **kw)
+    state = load_checkpoint(stem, solve_digest(task.problem, sparse, options, task.mesh, task.environment_parts))
+    touching = touch_vertices(task.problem, task.mesh.vertices, sparse, options.loaded_gap_tolerance)
+    assert state.completed == 1
+    assert len(state.cloud) == len(sparse) + len(full.refined_points) > len(sparse) + len(touching)  # refined
+    _assert_same_plan(solve(task.problem, sparse, options, checkpoint=stem, resume=True, **kw), full)
