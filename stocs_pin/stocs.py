@@ -460,11 +460,10 @@ def solve(
         return opts.time_limit is None or time.perf_counter() - t_start < opts.time_limit
 
     n_given = len(cloud)
-    closest = ClosestPoints(cloud, problem.environment)
     if state is not None:
         cloud = np.ascontiguousarray(state.cloud, dtype=np.float64)  # with its touch points and mesh samples
-        closest = ClosestPoints(cloud, problem.environment)
-    elif opts.touch_points and object_mesh is not None:
+    closest = ClosestPoints(cloud, problem.environment)
+    if state is None and opts.touch_points and object_mesh is not None:
         band = opts.loaded_gap_tolerance if np.isfinite(opts.loaded_gap_tolerance) else LOADED_GAP_TOLERANCE
         touching = touch_vertices(problem, object_mesh.vertices, cloud, band)
         if len(touching):
