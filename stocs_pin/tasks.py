@@ -170,7 +170,7 @@ MIN_PENETRATION_TOLERANCE = 1e-6
 ROBOT_CONTACT_TOLERANCE = 1e-3
 #: Largest angle between a robot contact's normal and the object's inward normal cone at
 #: its point, rad (5 deg): a face's normal, or on an edge or vertex any direction between its
-#: faces' normals (:func:`~stocs_pin.paper.stand_ins.normal_cone_deviation`). The robot's
+#: faces' normals (:func:`~stocs_pin.geometry.surface.normal_cone_deviation`). The robot's
 #: friction pyramid is built about the given normal, so a normal tilted against the surface
 #: lets its forces leave the true friction cone by that angle (box_wall_slide's first patch
 #: pushed at 45 deg through a flat face with friction 0.1, 2.4 N outside the cone about the
@@ -842,7 +842,7 @@ def _check_robot_contacts(label: str, robot: RobotContact, mesh: TriangleMesh | 
     """
     if mesh is not None:
         # Exact closest points on all faces, vectorised (one helper for the whole package).
-        from .paper.stand_ins import closest_points_on_mesh, normal_cone_deviation
+        from .geometry.surface import closest_points_on_mesh, normal_cone_deviation
 
         _, _, distance, face_normal = closest_points_on_mesh(mesh, robot.points)
         tilt = normal_cone_deviation(mesh, robot.points, -robot.normals)

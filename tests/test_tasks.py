@@ -370,7 +370,7 @@ def test_robot_normals_must_lie_in_the_surface_normal_cone(tmp_path):
         "50 um beside an edge, bisector": ([[-0.025, -0.02495, 0.0]], [[1.0, 1.0, 0.0]], True),
         "1 mm beside an edge, bisector": ([[-0.025, -0.024, 0.0]], [[1.0, 1.0, 0.0]], False),
     }
-    from stocs_pin.paper.stand_ins import normal_cone_deviation
+    from stocs_pin.geometry.surface import normal_cone_deviation
 
     box = load_builtin("box_push").mesh
     # A direction 90 deg or more outside the cone has no projection onto it: pi.

@@ -113,7 +113,8 @@ from .mapping import (
     load_paper_tasks,
 )
 from .schema import TASKS_FILE, PaperRow, PaperTaskError, read_tasks_json
-from .stand_ins import FLATTEN_ITERATIONS, STAND_INS, StandIn, StandInFit, closest_points_on_mesh
+from ..geometry.surface import closest_points_on_mesh
+from .stand_ins import FLATTEN_ITERATIONS, STAND_INS, StandIn, StandInFit
 
 __all__ = [
     "DEFAULT_MODELS_DIR",

@@ -39,7 +39,8 @@ from .schema import (
     _read_row,
     read_tasks_json,
 )
-from .stand_ins import STAND_INS, StandInFit, _fit_stand_in, _rest_shift, closest_points_on_mesh
+from ..geometry.surface import closest_points_on_mesh
+from .stand_ins import STAND_INS, StandInFit, _fit_stand_in, _rest_shift
 
 __all__ = ["DEFAULT_MODELS_DIR", "PAPER_TABLE_I", "POINT_COUNT_RULES", "TABLE_I_ORACLES", "PaperTask",
            "PoseCheck", "load_paper_tasks"]
