@@ -517,9 +517,11 @@ def solve(
     def save(completed: int) -> None:
         if checkpoint is not None:
             save_checkpoint(checkpoint, LoopState(
-                completed, time.perf_counter() - t_start, cloud, index_sets, contact_sets, it.positions,
-                it.rotations, it.values, ws.helper_axis, ws.fixed_zero, ws.face_normals, history, logs,
-                ended_infeasible, may_resume, resume_eps, restart_eps, restarted_at), digest)
+                completed=completed, elapsed=time.perf_counter() - t_start, cloud=cloud, index_sets=index_sets,
+                contact_sets=contact_sets, positions=it.positions, rotations=it.rotations, values=it.values,
+                helper_axis=ws.helper_axis, fixed_zero=ws.fixed_zero, face_normals=ws.face_normals,
+                history=history, logs=logs, ended_infeasible=ended_infeasible, may_resume=may_resume,
+                resume_eps=resume_eps, restart_eps=restart_eps, restarted_at=restarted_at), digest)
 
     for k in range(first, opts.max_outer_iterations + 1):
         if k > first:
@@ -558,12 +560,10 @@ def solve(
                                         interrupt=interrupt, shorten_interrupted=shorten_sinking,
                                         start_elastic=start_elastic)
         helper_axis = ws.helper_axis.copy()  # the frames' tangent bases, which a solve turns
-        # (At the top of an iteration k <= the cap, so the cap's last-iteration rule is moot.)
-        resumable = may_resume
-        sqp_res = inner_solve(eps_start=resume_eps if resumable else restart_eps)
+        sqp_res = inner_solve(eps_start=resume_eps if may_resume else restart_eps)
         failed_outright = sqp_res.status is Status.INFEASIBLE or (
             sqp_res.status is Status.RELAXED and not sqp_res.out_of_budget)
-        if resumable and grew and failed_outright and time_left():
+        if may_resume and grew and failed_outright and time_left():
             ws.helper_axis = helper_axis  # start as the restart did before the first attempt
             sqp_res = _chained(sqp_res, inner_solve(eps_start=restart_eps))
         if sqp_res.status is Status.NUMERICAL_FAILURE:
