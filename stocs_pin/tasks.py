@@ -844,8 +844,8 @@ def _check_robot_contacts(label: str, robot: RobotContact, mesh: TriangleMesh | 
         # Exact closest points on all faces, vectorised (one helper for the whole package).
         from .geometry.surface import closest_points_on_mesh, normal_cone_deviation
 
-        _, _, distance, face_normal = closest_points_on_mesh(mesh, robot.points)
-        tilt = normal_cone_deviation(mesh, robot.points, -robot.normals)
+        surface, _, distance, face_normal = closest_points_on_mesh(mesh, robot.points)
+        tilt = normal_cone_deviation(mesh, robot.points, -robot.normals, surface=surface)
         for j in range(robot.n_points):  # a handful of contacts
             where = f"{label}: [robot] contact {j + 1} (point {robot.points[j].round(6).tolist()})"
             if not distance[j] <= ROBOT_CONTACT_TOLERANCE:

@@ -377,6 +377,16 @@ def test_robot_normals_must_lie_in_the_surface_normal_cone(tmp_path):
     assert normal_cone_deviation(box, [[-0.025, 0.0, 0.0]], [[1.0, 0.0, 0.0]])[0] == pytest.approx(np.pi)
     with pytest.raises(ValueError, match="must both be"):
         normal_cone_deviation(box, [[-0.025, 0.0, 0.0]] * 2, [[-1.0, 0.0, 0.0]])
+    # Given the closest surface points, it answers as when it computes them itself.
+    from stocs_pin.geometry.surface import closest_points_on_mesh
+
+    probe = np.array([[-0.0251, 0.003, 0.0], [-0.025, -0.02495, 0.0]])
+    pushes = np.array([[1.0, 0.1, 0.0], [1.0, 1.0, 0.0]])
+    on_surface = closest_points_on_mesh(box, probe)[0]
+    assert np.array_equal(normal_cone_deviation(box, probe, pushes, surface=on_surface),
+                          normal_cone_deviation(box, probe, pushes))
+    with pytest.raises(ValueError, match="shape of points"):
+        normal_cone_deviation(box, probe, pushes, surface=on_surface[:1])
     for name, (points, normals, accepted) in cases.items():
         data["robot"]["points"], data["robot"]["normals"] = points, normals
         path = write(tmp_path, data)

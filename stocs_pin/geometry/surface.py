@@ -70,7 +70,7 @@ NORMAL_CONE_BAND = 1e-4
 
 
 def normal_cone_deviation(mesh: TriangleMesh, points: np.ndarray, directions: np.ndarray,
-                          band: float = NORMAL_CONE_BAND) -> np.ndarray:
+                          band: float = NORMAL_CONE_BAND, *, surface: np.ndarray | None = None) -> np.ndarray:
     """Angle (rad) from each unit ``direction`` to the mesh's outward normal cone at the
     surface point closest to each of a few ``points``; 0 when the direction lies in it.
 
@@ -79,6 +79,8 @@ def normal_cone_deviation(mesh: TriangleMesh, points: np.ndarray, directions: np
     edge, the normals around a vertex. The direction's angle to the cone is its angle to
     its projection onto it (a non-negative least-squares fit by those normals); a
     direction at 90 deg or more from every normal of the cone projects to 0 and gets pi.
+    ``surface``: those closest surface points, when the caller has them already
+    (:func:`closest_points_on_mesh`); computed here otherwise.
     """
     from scipy.optimize import nnls
 
@@ -86,7 +88,10 @@ def normal_cone_deviation(mesh: TriangleMesh, points: np.ndarray, directions: np
     directions = np.atleast_2d(np.asarray(directions, dtype=np.float64))
     if points.shape != directions.shape or points.shape[1] != 3:
         raise ValueError(f"points {points.shape} and directions {directions.shape} must both be (k, 3)")
-    surface, _, _, _ = closest_points_on_mesh(mesh, points)
+    if surface is None:
+        surface, _, _, _ = closest_points_on_mesh(mesh, points)
+    elif np.shape(surface) != points.shape:
+        raise ValueError(f"surface {np.shape(surface)} must have the shape of points {points.shape}")
     _, d2 = _closest_on_each_face(mesh, surface)
     near = np.sqrt(d2) <= band
     out = np.empty(len(directions))
