@@ -435,13 +435,14 @@ def solve(
         checkpoint: a file (``.npz`` appended unless it ends so): the loop's state is
             written there (one NumPy archive, replaced atomically, no pickle) before every
             outer iteration after the first, and when the time limit stops the loop or the
-            outer-iteration cap ends it unfinished or relaxed (:mod:`stocs_pin.checkpoint`).
+            outer-iteration cap ends it unfinished (:mod:`stocs_pin.checkpoint`).
         resume: continue from ``checkpoint``, which must exist and be of this solve (the
             same problem, cloud, mesh, parts and options; the time limit, which counts the
             time already spent, and the outer-iteration cap may differ). A solve killed
             and resumed gives the result of the uninterrupted one; a solve stopped by its
-            limits goes on from where they stopped it; so does one whose last outer
-            iteration took a relaxed inner solve as the answer only because of the cap.
+            limits goes on from where they stopped it. (Under a cap, the last outer
+            iteration takes a relaxed inner solve as the answer and the loop ends there,
+            so a capped solve that stopped that way has no checkpoint of its last step.)
     """
     opts = options or StocsOptions()
     cloud = np.ascontiguousarray(cloud, dtype=np.float64)
@@ -620,10 +621,6 @@ def solve(
                 if sqp_res.face_normal_pass is False:
                     message += (" (the pass about the mesh faces' normals did not converge: the "
                                 "forces lie in the cones of the smoothed contact normals)")
-                if may_resume and not resumable:
-                    # Only the cap made this relaxed solve the answer: with a higher cap the
-                    # loop would go on from here, as a resumed solve then does.
-                    save(k)
                 break
             # Samples between the cloud points penetrate: they join the cloud and the index
             # sets (the next oracle round sees the sets grown and rebuilds the problem).

@@ -82,20 +82,6 @@ def test_a_solve_stopped_by_its_cap_goes_on_with_a_higher_one(tmp_path):
     _assert_same_plan(resumed, full)
 
 
-def test_a_relaxed_answer_at_the_cap_goes_on_with_a_higher_one(box_push, tmp_path):
-    task, options, full = box_push
-    stem = tmp_path / "capped"
-    # Under a cap of 1 the first inner solve, stopped by its budget at a relaxed stage, is
-    # the answer; its checkpoint lets a higher cap resume that relaxed solve.
-    capped = _solve(task, replace(options, max_outer_iterations=1), checkpoint=stem)
-    assert capped.outer_iterations == 1 and capped.status != "converged"
-    state = load_checkpoint(stem, solve_digest(task.problem, task.points, options, task.mesh,
-                                               task.environment_parts))
-    assert state.completed == 1 and state.may_resume
-    resumed = _solve(task, options, checkpoint=stem, resume=True)
-    _assert_same_plan(resumed, full)
-
-
 def test_a_killed_solve_on_two_environment_parts_resumes_to_the_same_plan(tmp_path):
     task = load_builtin("edge_wall_slide")  # floor and wall: contacts coded per part
     assert len(task.problem.environment.contact_parts) == 2
