@@ -441,8 +441,10 @@ def solve(
             time already spent, and the outer-iteration cap may differ). A solve killed
             and resumed gives the result of the uninterrupted one; a solve stopped by its
             limits goes on from where they stopped it. (Under a cap, the last outer
-            iteration takes a relaxed inner solve as the answer and the loop ends there,
-            so a capped solve that stopped that way has no checkpoint of its last step.)
+            iteration takes a relaxed inner solve as the answer and the loop ends there;
+            the checkpoint left is the one written before that iteration, none under a cap
+            of 1, so a resume with a higher cap re-runs that iteration and goes on, and one
+            with the same cap gives the same answer.)
     """
     opts = options or StocsOptions()
     cloud = np.ascontiguousarray(cloud, dtype=np.float64)
