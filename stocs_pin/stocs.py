@@ -593,8 +593,11 @@ def solve(
                       and opts.inner_iterations_growth > 0)
         resumable = may_resume and k < opts.max_outer_iterations
         ended = sqp_res.ended_near_solution or (sqp_res.status is Status.RELAXED and not resumable)
+        # Ended only because the cap leaves no outer iteration to resume it in: no
+        # refinement or stall verdict that a higher cap would not reach here.
+        ended_by_cap = may_resume and not resumable
         if ended and penetration <= opts.penetration_tolerance:
-            added = refine.deepest(it) if refine is not None else {}
+            added = refine.deepest(it) if refine is not None and not ended_by_cap else {}
             tighter = None
             if not added and restart_eps is None and k < opts.max_outer_iterations and time_left():
                 def fails_check():
@@ -637,7 +640,7 @@ def solve(
             save(k)  # a solve stopped by its time limit can go on with more time
             break
         if not grew and not starts_over:
-            if ended:
+            if ended and not ended_by_cap:
                 status, message = Status.INFEASIBLE, (
                     f"stalled: whole-cloud penetration {penetration:.2e} m but the oracle found no new point")
                 break
