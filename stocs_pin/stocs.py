@@ -720,12 +720,17 @@ class _MeshRefinement:
         the sets of their steps and, like the oracle's time smoothing, of the neighbouring
         steps (a ridge that pokes in at one step is near at the next)."""
         first, T = len(cloud), len(index_sets)
+        # One cloud point per distinct sample: the same vertex deepest at several steps
+        # (box_pivot's corner at five) would otherwise join the cloud, and through the time
+        # smoothing a step's index set, more than once: coincident contacts, redundant rows.
+        samples, slot = np.unique(np.array(list(added.values())), axis=0, return_inverse=True)
         extra = [[] for _ in range(T)]
-        for j, t in enumerate(added):
+        for j, t in zip(slot.reshape(-1), added):
             for u in range(max(0, t - self.time_smoothing), min(T, t + self.time_smoothing + 1)):
-                extra[u].append(first + j)
+                if first + j not in extra[u]:
+                    extra[u].append(first + j)
         sets = [np.concatenate([s, np.asarray(e, dtype=np.int64)]) for s, e in zip(index_sets, extra)]
-        return np.vstack([cloud, np.array(list(added.values()))]), sets
+        return np.vstack([cloud, samples]), sets
 
 
 def _verified(problem, result: StocsResult, cloud, opts, object_mesh, environment_parts) -> StocsResult:

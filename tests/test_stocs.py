@@ -486,3 +486,24 @@ def test_a_relaxed_plan_that_slid_restarts_tighter_from_the_interpolated_poses(m
     assert len(starts) == 1 and kept.outer_iterations == 1
     assert not kept.success and kept.status == "check_failed"
     assert kept.iterations[0].tightening_certificate is None
+
+
+def test_mesh_refinement_adds_each_sample_once():
+    """The same vertex deepest at two steps joins the cloud once, and no step's index set
+    holds a point twice (through the time smoothing, its neighbour's copy)."""
+    from stocs_pin.stocs import _MeshRefinement
+
+    task = load_builtin("box_pivot")
+    options = stocs_options_for(task)
+    refine = _MeshRefinement(task.mesh, task.problem.environment, options)
+    corner, other = np.array([0.025, 0.025, -0.025]), np.array([0.025, -0.025, -0.025])
+    cloud = task.points[:10]
+    sets = [np.arange(2, dtype=np.int64) for _ in range(task.problem.n_steps)]
+    grown, new_sets = refine.extend(cloud, sets, {3: corner, 4: corner.copy(), 7: other})
+    assert len(grown) == len(cloud) + 2
+    assert {tuple(p) for p in grown[len(cloud):]} == {tuple(corner), tuple(other)}
+    for t, s in enumerate(new_sets):
+        assert len(np.unique(s)) == len(s), f"step {t} holds a point twice"
+    near_corner = {t for t, s in enumerate(new_sets) if any(np.allclose(grown[i], corner) for i in s[2:])}
+    smoothing = options.oracle.time_smoothing if options.oracle.kind.time_smoothing else 0
+    assert near_corner == set(range(3 - smoothing, 4 + smoothing + 1))
