@@ -594,10 +594,15 @@ def solve(
         resumable = may_resume and k < opts.max_outer_iterations
         ended = sqp_res.ended_near_solution or (sqp_res.status is Status.RELAXED and not resumable)
         # Ended only because the cap leaves no outer iteration to resume it in: no
-        # refinement or stall verdict that a higher cap would not reach here.
+        # refinement or stall verdict here that a higher cap would not reach.
         ended_by_cap = may_resume and not resumable
         if ended and penetration <= opts.penetration_tolerance:
-            added = refine.deepest(it) if refine is not None and not ended_by_cap else {}
+            added = refine.deepest(it) if refine is not None else {}
+            if added and ended_by_cap:
+                # Samples sink, so this is no answer; a higher cap would go on from here
+                # without refining (the loop's own checkpoint at the next iteration).
+                save(k)
+                break
             tighter = None
             if not added and restart_eps is None and k < opts.max_outer_iterations and time_left():
                 def fails_check():
@@ -629,11 +634,12 @@ def solve(
                 break
             # Samples between the cloud points penetrate: they join the cloud and the index
             # sets (the next oracle round sees the sets grown and rebuilds the problem).
+            n_before = len(cloud)
             cloud, index_sets = refine.extend(cloud, index_sets, added)
             closest = ClosestPoints(cloud, problem.environment)
             if opts.verbose:
                 log.info("      mesh refinement: %d sample(s) deeper than %.1e m added (steps %s)",
-                         len(added), opts.penetration_tolerance, sorted(added))
+                         len(cloud) - n_before, opts.penetration_tolerance, sorted(added))
             continue
         if opts.time_limit is not None and time.perf_counter() - t_start > opts.time_limit:
             timed_out = f"time limit of {opts.time_limit:g} s reached after {k} outer iterations"

@@ -230,13 +230,13 @@ def test_a_killed_solve_resumes_after_a_mesh_refinement(tmp_path):
     _assert_same_plan(solve(task.problem, sparse, options, checkpoint=stem, resume=True, **kw), full)
 
 
-def test_a_relaxed_answer_at_the_cap_resumes_with_a_higher_one(tmp_path):
+def test_a_relaxed_solve_at_the_cap_resumes_with_a_higher_one(tmp_path):
     """box_pivot with a sparse 15 mm cloud and 2 QPs per outer iteration: at outer iteration 2
-    the inner solve is relaxed and stopped by its budget, which a higher cap would resume.
-    Under a cap of 2 it is the answer, as it is: no mesh refinement that a higher cap would
-    not make there (before, the samples joined and the loop ended at the cap with a
-    checkpoint no uninterrupted solve has). Resumed with a cap of 4 from the checkpoint
-    written before that iteration, the solve gives the uncapped plan."""
+    the inner solve is relaxed and stopped by its budget, which a higher cap would resume,
+    and mesh samples sink. Under a cap of 2 the solve ends there unfinished, without the
+    mesh refinement that a higher cap would not make at that iteration (before, the samples
+    joined and the checkpoint held a cloud no uninterrupted solve has). Resumed with a cap
+    of 4, the solve gives the uncapped plan."""
     from stocs_pin.geometry.pointcloud import sample_surface
 
     task = load_builtin("box_pivot")
@@ -248,7 +248,7 @@ def test_a_relaxed_answer_at_the_cap_resumes_with_a_higher_one(tmp_path):
     stem = tmp_path / "capped"
     capped = solve(task.problem, sparse, replace(options, max_outer_iterations=2), checkpoint=stem, **kw)
     assert capped.outer_iterations == 2 and capped.iterations[-1].sqp_status == "relaxed"
-    assert len(capped.refined_points) == 0 and capped.status in ("relaxed", "check_failed")
+    assert len(capped.refined_points) == 0 and capped.status == "iteration_limit" and not capped.success
     state = load_checkpoint(stem, solve_digest(task.problem, sparse, options, task.mesh, task.environment_parts))
-    assert state.completed == 1 and len(state.cloud) == len(capped.solver_cloud(sparse))
+    assert state.completed == 2 and len(state.cloud) == len(capped.solver_cloud(sparse))
     _assert_same_plan(solve(task.problem, sparse, options, checkpoint=stem, resume=True, **kw), full)
