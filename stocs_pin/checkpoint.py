@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .fileio import atomic_write, pack_nested, pack_ragged, unpack_nested, unpack_ragged
+from .fileio import atomic_write, pack_nested, pack_ragged, read_archive, unpack_nested, unpack_ragged
 from .provenance import options_as_dict, problem_digest
 
 __all__ = ["CHECKPOINT_FORMAT", "LoopState", "checkpoint_path", "load_checkpoint", "save_checkpoint", "solve_digest"]
@@ -149,8 +149,6 @@ def load_checkpoint(path: str | os.PathLike, digest: str) -> LoopState:
     corrupt, incomplete or inconsistent, written by another version of the package, or of
     another solve.
     """
-    import zipfile
-
     from . import __version__
     from .sqp import IterationLog
     from .stocs import OuterIterationLog
@@ -158,11 +156,10 @@ def load_checkpoint(path: str | os.PathLike, digest: str) -> LoopState:
     file = checkpoint_path(path)
     if not file.is_file():
         raise FileNotFoundError(f"checkpoint file {file} does not exist")
+    d = read_archive(file, "checkpoint")
     try:
-        with np.load(file, allow_pickle=False) as data:
-            d = {k: data[k] for k in data.files}
         summary = json.loads(d.pop("summary_json").tobytes().decode())
-    except (OSError, ValueError, EOFError, KeyError, UnicodeDecodeError, zipfile.BadZipFile) as exc:
+    except (ValueError, KeyError, UnicodeDecodeError) as exc:
         raise ValueError(f"{file}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
     if not isinstance(summary, dict) or summary.get("format") != CHECKPOINT_FORMAT:
         got = summary.get("format") if isinstance(summary, dict) else summary

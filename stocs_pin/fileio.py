@@ -63,9 +63,6 @@ def load_pair(path: str | os.PathLike, what: str, formats) -> tuple[dict, dict, 
     invalid JSON, another format or an unreadable archive is ValueError naming the file.
     """
     import json
-    import zipfile
-
-    import numpy as np
 
     npz_path, json_path = pair_paths(path)
     for p in (npz_path, json_path):
@@ -81,12 +78,21 @@ def load_pair(path: str | os.PathLike, what: str, formats) -> tuple[dict, dict, 
     if summary.get("format") not in formats:
         expected = repr(formats[0]) if len(formats) == 1 else f"one of {list(formats)}"
         raise ValueError(f"{json_path}: key 'format' must be {expected}, got {summary.get('format')!r}")
+    return summary, read_archive(npz_path, f"{what} archive"), npz_path, json_path
+
+
+def read_archive(path: str | os.PathLike, what: str) -> dict:
+    """All arrays of a NumPy archive, read without pickle; a corrupt or truncated file is
+    ValueError naming it ("PATH: not a readable WHAT (...)")."""
+    import zipfile
+
+    import numpy as np
+
     try:
-        with np.load(npz_path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise ValueError(f"{npz_path}: not a readable {what} archive ({type(exc).__name__}: {exc})") from exc
-    return summary, arrays, npz_path, json_path
+        raise ValueError(f"{path}: not a readable {what} ({type(exc).__name__}: {exc})") from exc
 
 
 def pack_ragged(name: str, items, width: int | None = None) -> dict:
