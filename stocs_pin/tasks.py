@@ -69,7 +69,8 @@ Schema (SI units: m, kg, s, N, rad; all paths relative to the task file)
     quaternion_xyzw = [x, y, z, w]     # exactly one of quaternion_xyzw (Pinocchio order)
     # quaternion_wxyz = [w, x, y, z]   # ... or quaternion_wxyz (converted); unit norm (1e-5)
     settle = false                     # optional: replace the pose by the one it comes to
-                                       # rest in when set down there (settled_placement)
+                                       # rest in when set down there (settled_placement,
+                                       # on the cloud and the mesh's vertices)
 
     [settings]                         # optional; defaults shown
     n_steps = 11; dt = 0.1; friction = 1.0; friction_edges = 6
@@ -1044,9 +1045,13 @@ def load_task(path: str | os.PathLike, *, cache_dir: str | os.PathLike | None = 
     parts = _read_environment(label, data["environment"], base, cache_dir)
     environment = parts[0].sdf if len(parts) == 1 else Union([p.sdf for p in parts])
 
+    # Set down on the mesh's vertices too: the cloud misses a box's corners, and on a
+    # scanned table box_push's goal, settled on its cloud alone, held a corner 0.16 mm in the
+    # table, so the solver's touch points (the mesh vertices it rests on) started inside it.
+    rest_points = points if mesh is None else np.vstack([points, mesh.vertices])
     for key in (k for k, wanted in settle.items() if wanted):
         try:
-            poses[key] = settled_placement(environment, points, poses[key], body.com, gravity)
+            poses[key] = settled_placement(environment, rest_points, poses[key], body.com, gravity)
         except ValueError as exc:
             pose_readers[key].key_error("settle", f"= true, but the pose cannot be settled: {exc}")
     start, goal = poses["start"], poses["goal"]

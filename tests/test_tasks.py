@@ -276,6 +276,23 @@ def test_settled_placement_lifts_a_penetrating_start(depth):
     np.testing.assert_allclose(out.rotation, np.eye(3), atol=1e-12)
 
 
+def test_settle_rests_on_the_mesh_corners_the_cloud_misses(tmp_path):
+    """A bump 0.2 mm high under the box's corner, between its cloud points (1 cm apart):
+    set down on the cloud alone, the box lay flat with the corner 0.2 mm inside the bump
+    (on a scanned table the solver's touch points, the mesh vertices it rests on, then
+    started inside the table). Set down on its mesh vertices too, it tilts onto the bump."""
+    data = base_task()
+    data["environment"].append({"type": "sphere", "center": [0.475, 0.475, -0.0018], "radius": 0.002})
+    data["start"]["settle"] = True
+    task = load_task(write(tmp_path, data, "bump.toml"))
+    start, env = task.problem.start, task.problem.environment
+    corners = env.evaluate_exact(start.translation + task.mesh.vertices @ start.rotation.T)[0]
+    cloud = env.evaluate_exact(start.translation + task.points @ start.rotation.T)[0]
+    assert corners.min() >= -1e-9 and cloud.min() >= -1e-9
+    assert corners.min() <= 1e-9  # the corner is one of the points it rests on
+    assert np.linalg.norm(pin.log3(start.rotation)) > 1e-3  # tilted onto the bump, not lying flat
+
+
 def test_settle_key_replaces_the_pose_and_is_validated(tmp_path):
     """On a table tilted by 0.03 rad both poses, set down level, lie on it after loading; a
     pose that cannot be settled (over nothing, beside a ball) is refused naming the key."""
