@@ -1045,9 +1045,10 @@ def load_task(path: str | os.PathLike, *, cache_dir: str | os.PathLike | None = 
     parts = _read_environment(label, data["environment"], base, cache_dir)
     environment = parts[0].sdf if len(parts) == 1 else Union([p.sdf for p in parts])
 
-    # Set down on the mesh's vertices too: the cloud misses a box's corners, and on a
-    # scanned table box_push's goal, settled on its cloud alone, held a corner 0.16 mm in the
-    # table, so the solver's touch points (the mesh vertices it rests on) started inside it.
+    # Set down on the mesh's vertices too: the cloud misses a box's corners. On a scanned
+    # table box_push's goal, settled on its cloud alone, held a corner 0.14-0.46 mm in the
+    # table (cloud seeds 0-3), so the solver's touch points (the mesh vertices it rests on)
+    # started inside it.
     rest_points = points if mesh is None else np.vstack([points, mesh.vertices])
     for key in (k for k, wanted in settle.items() if wanted):
         try:

@@ -289,8 +289,13 @@ def test_settle_rests_on_the_mesh_corners_the_cloud_misses(tmp_path):
     corners = env.evaluate_exact(start.translation + task.mesh.vertices @ start.rotation.T)[0]
     cloud = env.evaluate_exact(start.translation + task.points @ start.rotation.T)[0]
     assert corners.min() >= -1e-9 and cloud.min() >= -1e-9
-    assert corners.min() <= 1e-9  # the corner is one of the points it rests on
-    assert np.linalg.norm(pin.log3(start.rotation)) > 1e-3  # tilted onto the bump, not lying flat
+    # The corner over the bump is one of the points it rests on, 0.2 mm up on the bump (not
+    # on the plane, where the +x corners rest), so the box is tilted, not lying flat.
+    world = start.translation + task.mesh.vertices @ start.rotation.T
+    on_bump = np.argmin(np.linalg.norm(world[:, :2] - [0.475, 0.475], axis=1))
+    assert abs(corners[on_bump]) <= 1e-9
+    assert world[on_bump, 2] == pytest.approx(2e-4, abs=2e-5)
+    assert np.linalg.norm(pin.log3(start.rotation)) > 1e-3
 
 
 def test_settle_key_replaces_the_pose_and_is_validated(tmp_path):
