@@ -746,8 +746,15 @@ def _verified(problem, result: StocsResult, cloud, opts, object_mesh, environmen
     physics = check(problem, result, cloud, opts, mesh=object_mesh, environment_parts=environment_parts)
     result.verification = physics.summary()
     if result.success and not physics.passes():
+        # The loop's own account is kept after the failures: which stage a relaxed solve
+        # reached, or that the pass about the faces' normals did not converge (box_pivot on
+        # a scanned table: the forces lay in the smoothed normals' cones, 0.047 N outside
+        # the faces' ones, and the check's message said only "converged").
+        said = result.message
         result.message = f"{result.status}, but the independent check failed: " + "; ".join(
             str(f) for f in physics.failures())
+        if said and said != result.status:
+            result.message += f" (the solver: {said})"
         result.success, result.status = False, CHECK_FAILED
     elif result.success and result.status in (Status.STALLED.value, Status.RELAXED.value):
         result.message += "; the independent check passed with the tolerances of a converged solve"

@@ -359,6 +359,7 @@ def test_stocs_calls_a_stalled_plan_a_success_only_if_the_check_passes(monkeypat
     result = solve(task.problem, task.points, stocs_options_for(task))
     assert not result.success and result.status == verify_module.CHECK_FAILED
     assert result.message.startswith("stalled") and "balance_force" in result.message
+    assert "(the solver: inner solve stalled within 10x the tolerance (test))" in result.message
 
 
 def test_builtin_plan_has_no_force_across_a_gap():
