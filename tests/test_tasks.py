@@ -286,12 +286,12 @@ def test_settle_rests_on_the_mesh_corners_the_cloud_misses(tmp_path):
     data["start"]["settle"] = True
     task = load_task(write(tmp_path, data, "bump.toml"))
     start, env = task.problem.start, task.problem.environment
-    corners = env.evaluate_exact(start.translation + task.mesh.vertices @ start.rotation.T)[0]
+    world = start.translation + task.mesh.vertices @ start.rotation.T
+    corners = env.evaluate_exact(world)[0]
     cloud = env.evaluate_exact(start.translation + task.points @ start.rotation.T)[0]
     assert corners.min() >= -1e-9 and cloud.min() >= -1e-9
     # The corner over the bump is one of the points it rests on, 0.2 mm up on the bump (not
     # on the plane, where the +x corners rest), so the box is tilted, not lying flat.
-    world = start.translation + task.mesh.vertices @ start.rotation.T
     on_bump = np.argmin(np.linalg.norm(world[:, :2] - [0.475, 0.475], axis=1))
     assert abs(corners[on_bump]) <= 1e-9
     assert world[on_bump, 2] == pytest.approx(2e-4, abs=2e-5)
