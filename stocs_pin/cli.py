@@ -60,6 +60,8 @@ def _solve(args) -> int:
     limits = {"time_limit": args.time_limit}
     if args.max_outer is not None:
         limits["max_outer_iterations"] = args.max_outer
+    if args.distance_gradient is not None:
+        limits["distance_gradient"] = args.distance_gradient
     options = stocs_options_for(task, OracleKind.parse(args.oracle), verbose=not args.quiet, **limits)
     if not args.quiet:
         seed = f", seed {task.seed}" if task.seed is not None else ""
@@ -385,6 +387,10 @@ def build_parser() -> argparse.ArgumentParser:
                           "(exit code 1) and reports its last plan, checked (default: none)")
     sol.add_argument("--max-outer", type=_positive(int), default=None, metavar="N",
                      help="outer iteration cap (default: StocsOptions' 20)")
+    sol.add_argument("--distance-gradient", choices=("contact", "exact"), default=None,
+                     help="linearise the contact distances on meshes with the smoothed contact "
+                          "normal (contact, the default) or the faces' own normals (exact: for "
+                          "objects sliding on scanned, faceted surfaces; see StocsOptions)")
     sol.add_argument("--seed", type=_nonnegative_int, default=None, metavar="N",
                      help="point-cloud sampling seed, replacing the task file's [object] seed "
                           "(mesh objects only; default: the file's, else 0)")

@@ -158,13 +158,16 @@ class Quantities:
 
     def exact_distances(self):
         """``(phi, grad)`` of the index points (exact where the environment knows how).
-        In the face-normal pass (``ws.face_normals``) the gradient of a touching point (within
-        ``exact.FACE_BLEND`` outside a mesh) is the nearest face's normal, as its frame is,
-        and farther out the distance's own gradient: on a face both are, where the smoothed
-        normal near a rounded edge is not (box_ledge: 0.68 rad off, and the pass crept at 0.8
-        per QP)."""
+        ``grad`` is the contact normal, as the frames are, unless the model's
+        ``distance_gradient`` is ``"exact"`` or this is the face-normal pass
+        (``ws.face_normals``): then it is the gradient of the distance, the nearest face's
+        normal for a touching point (within ``exact.FACE_BLEND`` outside a mesh) and the
+        direction from the nearest point farther out. On a face both are the face's normal,
+        where the smoothed one near a rounded edge is not (box_ledge: 0.68 rad off, and the
+        pass crept at 0.8 per QP)."""
         if self._phi is None:
-            self._phi = self.model.contact_distances(self.model.world_points(self.it), self.ws.face_normals)
+            own = self.ws.face_normals or self.model.distance_gradient == "exact"
+            self._phi = self.model.contact_distances(self.model.world_points(self.it), own)
         return self._phi
 
 

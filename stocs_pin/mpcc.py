@@ -50,10 +50,13 @@ from .constraints import ANG, DX, INF, OMEGA, VEL, RowLayout, skew
 from .geometry.sdf import exact_by_part
 from .problem import TrajectoryProblem
 
-__all__ = ["INF", "InnerMPCC", "Iterate", "MPCCWorkspace", "VariableLayout", "helper_axes", "pyramid_edges",
+__all__ = ["DISTANCE_GRADIENTS", "INF", "InnerMPCC", "Iterate", "MPCCWorkspace", "VariableLayout", "helper_axes", "pyramid_edges",
            "skew", "tangent_basis"]
 
 STEP_HEADER = 12  # per-step block: pose step (dx, omega), then twist (v, w)
+
+#: The linearisations of the distance rows (:class:`InnerMPCC`'s ``distance_gradient``).
+DISTANCE_GRADIENTS = ("contact", "exact")
 
 
 #: Added to ``|n|`` before choosing a tangent basis's helper axis (the world axis least
@@ -318,10 +321,21 @@ class InnerMPCC:
             distance). The same object point may appear once per part: a box edge
             in a corner pushes on the floor and on the wall, each contact with its own
             non-penetration constraint, force, friction pyramid and complementarity.
+        distance_gradient: how the distance rows are linearised on a mesh (the values are
+            the exact distances either way): ``"contact"`` (default) with the contact
+            normal, the frames' normal, interpolated across smooth edges and rounded at
+            convex creases within 1 mm; ``"exact"`` with the gradient of the exact distance
+            (the nearest face's normal within ``exact.FACE_BLEND`` outside, the direction
+            from the nearest point beyond), which the face-normal pass always uses
+            (:attr:`StocsOptions.distance_gradient <stocs_pin.stocs.StocsOptions>`).
     """
 
     def __init__(self, problem: TrajectoryProblem, index_points: list[np.ndarray],
-                 frame_derivatives: bool = False, parts: list[np.ndarray] | None = None):
+                 frame_derivatives: bool = False, parts: list[np.ndarray] | None = None,
+                 distance_gradient: str = "contact"):
+        if distance_gradient not in DISTANCE_GRADIENTS:
+            raise ValueError(f"distance_gradient must be one of {', '.join(map(repr, DISTANCE_GRADIENTS))}, "
+                             f"got {distance_gradient!r}")
         if len(index_points) != problem.n_steps:
             raise ValueError(
                 f"index_points must have one entry per time step ({problem.n_steps}), "
@@ -335,6 +349,7 @@ class InnerMPCC:
             pts.append(p)
         self.problem = problem
         self.frame_derivatives = bool(frame_derivatives)
+        self.distance_gradient = distance_gradient
         self.index_points = pts
         self.layout = VariableLayout(
             [p.shape[0] for p in pts], problem.n_robot, problem.friction_edges, problem.sliding

@@ -42,7 +42,7 @@ import pinocchio as pin
 
 from .checkpoint import LoopState, load_checkpoint, save_checkpoint, solve_digest
 from .fileio import load_pair, pack_nested, pack_ragged, save_pair, unpack_nested, unpack_ragged
-from .mpcc import InnerMPCC, Iterate
+from .mpcc import DISTANCE_GRADIENTS, InnerMPCC, Iterate
 from .oracle import ClosestPoints, OracleOptions, select, support_points
 from .problem import TrajectoryProblem
 from .provenance import Provenance
@@ -165,6 +165,17 @@ class StocsOptions:
             that passes the check is never restarted (docs/true_contact.md: the measurement on
             all 31 tasks and on other cloud seeds). False ends the loop there, as the paper's.
             Default True.
+        distance_gradient: how the inner problem linearises its distance rows on mesh
+            environments (:class:`~stocs_pin.mpcc.InnerMPCC`): ``"contact"`` with the
+            contact normal, smoothed across smooth edges like the friction frames (the
+            default); ``"exact"`` with the gradient of the exact distance, the faces' own
+            normals, the friction frames keeping the smoothed one. On a faceted surface the
+            two differ by up to the facets' angle (a scanned table: 14 mrad median), so the
+            default linearises the gap of a contact that slides 1 cm along a face about
+            0.14 mm wrong, where the tight stages want micrometres. ``"exact"`` then
+            helps: box_push and box_pivot on a scanned table (README, Scanned table tops). It hurts
+            contacts that roll across facets or meet creases: fractal_sphere and sofa_pillow
+            fail with it. Primitives have one gradient, so either is the same there.
         time_limit: wall-clock budget of the loop, s, or None (no limit, the default). It
             is checked after every accepted SQP step (through the SQP ``interrupt`` hook)
             and after every outer iteration; a solve that reaches it stops with status
@@ -187,6 +198,7 @@ class StocsOptions:
     deep_candidates: bool = True
     resume_relaxed: bool = True
     tight_restart: bool = True
+    distance_gradient: str = "contact"
     time_limit: float | None = None
     verbose: bool = False
 
@@ -198,6 +210,9 @@ class StocsOptions:
             raise ValueError(f"exchange_penetration must be > 0, got {self.exchange_penetration}")
         if self.support_points < 0:
             raise ValueError(f"support_points must be >= 0, got {self.support_points}")
+        if self.distance_gradient not in DISTANCE_GRADIENTS:
+            raise ValueError(f"distance_gradient must be one of {', '.join(map(repr, DISTANCE_GRADIENTS))}, "
+                             f"got {self.distance_gradient!r}")
         if self.inner_iterations_growth < 0:
             raise ValueError(f"inner_iterations_growth must be >= 0, got {self.inner_iterations_growth}")
         if not self.penetration_tolerance > 0:
@@ -482,7 +497,7 @@ def solve(
     # parts, an index point within reach of two (a floor and a wall) is in contact with both.
     n_parts = len(problem.environment.contact_parts)
     contact_sets = [np.zeros(0, dtype=np.int64) for _ in range(T)]
-    mpcc = _inner_problem(problem, cloud, contact_sets, n_parts)
+    mpcc = _inner_problem(problem, cloud, contact_sets, n_parts, opts.distance_gradient)
     ws = mpcc.new_workspace()
     it = mpcc.initial_iterate(ws)
     solver = SQPSolver(opts.sqp)
@@ -497,7 +512,7 @@ def solve(
     first = 1
     if state is not None:
         index_sets, contact_sets = list(state.index_sets), list(state.contact_sets)
-        mpcc = _inner_problem(problem, cloud, contact_sets, n_parts)
+        mpcc = _inner_problem(problem, cloud, contact_sets, n_parts, opts.distance_gradient)
         ws = mpcc.new_workspace()
         ws.helper_axis, ws.fixed_zero, ws.face_normals = state.helper_axis.copy(), state.fixed_zero, state.face_normals
         it = Iterate(state.positions.copy(), state.rotations.copy(), state.values.copy())
@@ -536,7 +551,7 @@ def solve(
         new_contacts = _contacts(problem, cloud, new_sets, contact_sets, it, opts.second_contact_reach)
         grew = any(len(n) > len(o) for n, o in zip(new_contacts, contact_sets))
         if grew or k == 1:
-            new_mpcc = _inner_problem(problem, cloud, new_contacts, n_parts)
+            new_mpcc = _inner_problem(problem, cloud, new_contacts, n_parts, opts.distance_gradient)
             it, ws = new_mpcc.transfer(mpcc, ws, it)
             mpcc, index_sets, contact_sets = new_mpcc, new_sets, new_contacts
         history.append([i.copy() for i in index_sets])
@@ -662,10 +677,12 @@ def solve(
     return _verified(problem, result, cloud[:n_given], opts, object_mesh, environment_parts)
 
 
-def _inner_problem(problem: TrajectoryProblem, cloud: np.ndarray, contact_sets, n_parts: int) -> InnerMPCC:
+def _inner_problem(problem: TrajectoryProblem, cloud: np.ndarray, contact_sets, n_parts: int,
+                   distance_gradient: str = "contact") -> InnerMPCC:
     """The inner MPCC of coded contact sets (``cloud index * n_parts + part``)."""
     points = [cloud[c // n_parts] for c in contact_sets]
-    return InnerMPCC(problem, points, parts=[c % n_parts for c in contact_sets] if n_parts > 1 else None)
+    return InnerMPCC(problem, points, parts=[c % n_parts for c in contact_sets] if n_parts > 1 else None,
+                     distance_gradient=distance_gradient)
 
 
 def _contacts(problem: TrajectoryProblem, cloud: np.ndarray, index_sets, contact_sets, it: Iterate,

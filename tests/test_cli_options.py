@@ -29,6 +29,7 @@ def test_solve_help_lists_the_options(capsys):
     (["--max-outer", "0"], "argument --max-outer: must be > 0"),
     (["--max-outer", "1.5"], "argument --max-outer: expected a int"),
     (["--seed", "-1"], "argument --seed: must be >= 0"),
+    (["--distance-gradient", "face"], "argument --distance-gradient: invalid choice: 'face'"),
 ])
 def test_bad_option_values_are_usage_errors(capsys, argv, message):
     with pytest.raises(SystemExit) as exc:
@@ -81,6 +82,26 @@ def test_time_limit_interrupts_the_inner_solve():
     assert limited.verification is not None  # checked like any other plan
     with pytest.raises(ValueError, match="time_limit must be > 0"):
         StocsOptions(time_limit=0.0)
+
+
+def test_distance_gradient_reaches_the_solver_options(monkeypatch, capsys):
+    """``--distance-gradient`` offers the solver's choices and sets StocsOptions'."""
+    from stocs_pin import stocs
+    from stocs_pin.mpcc import DISTANCE_GRADIENTS
+
+    for choice in DISTANCE_GRADIENTS:
+        args = build_parser().parse_args(["solve", "box_push", "--distance-gradient", choice])
+        assert args.distance_gradient == choice
+    seen = []
+
+    def capture(task, options, **kwargs):
+        seen.append(options.distance_gradient)
+        return solve_task(task, options, **kwargs)
+
+    monkeypatch.setattr(stocs, "solve_task", capture)
+    assert main(["solve", "box_push", "-q", "--distance-gradient", "exact"]) == 0
+    assert main(["solve", "box_push", "-q"]) == 0
+    assert seen == ["exact", "contact"]
 
 
 def test_max_outer_caps_the_outer_loop(capsys):

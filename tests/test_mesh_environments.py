@@ -255,6 +255,34 @@ def test_on_a_coarse_grid_the_corner_push_loads_and_converges(load_tool, tmp_pat
     assert phys.passes(), phys.failures()
 
 
+def test_on_a_scanned_table_the_exact_distance_gradient_pivots_the_box(load_tool, tmp_path):
+    """box_pivot on the scanned table of tools/task_variants.py (``scan``: 1.7 cm cells,
+    0.2 mm height noise, start and goal settled), cloud seed 2, with
+    ``distance_gradient="exact"``: the distance rows linearised with the faces' own normals.
+    The facets' normals differ from the smoothed contact normal by 14 mrad (median), and
+    with the default linearisation this solve ends relaxed after 56 QPs (README, Scanned
+    table tops). The plan passes the check, the Coal mesh-level one included."""
+    import tomllib
+
+    from stocs_pin.tasks import builtin_tasks, load_task
+
+    tool = load_tool("task_variants")
+    source = builtin_tasks()["box_pivot"]
+    with open(source, "rb") as stream:
+        data = tool.VARIANTS["scan"](tool._absolute_paths(tomllib.load(stream), source.parent))
+    path = tmp_path / "box_pivot_scan.toml"
+    path.write_text(tool.to_toml(data))
+    task = load_task(path, seed=2)
+    assert [p.kind for p in task.environment_parts] == ["mesh"]
+    options = stocs_options_for(task, distance_gradient="exact")
+    result = solve_task(task, options)
+    assert result.success, result.message
+    assert result.verification["mesh_penetration"] <= options.penetration_tolerance
+    phys = check(task.problem, result, task.points, options)
+    assert phys.passes(), phys.failures()
+    assert phys.widest_loaded_gap <= options.loaded_gap_tolerance
+
+
 @pytest.mark.parametrize("solved", ["box_bowl"], indirect=True)
 def test_box_bowl_tilts_with_the_dish_and_rests_on_its_rim(solved):
     """The cube's tilt follows the dish's slope under it (z = 0.4 r^2: slope 0.8 (x - 0.5)),

@@ -218,3 +218,61 @@ def test_jacobians_with_one_contact_per_environment_part(frame_derivatives):
         rows = mpcc.part == j
         np.testing.assert_allclose(ws.normals[rows], part.evaluate(world[rows])[1], atol=1e-12)
     assert_jacobians_match_central_differences(mpcc, it, ws, frame_derivatives)
+
+
+def test_exact_distance_gradient_linearises_the_distance_rows_on_a_faceted_mesh():
+    """On a tessellated sphere (every edge smooth, so the contact normal is interpolated
+    across the faces) ``distance_gradient="exact"`` linearises the distance rows with the
+    gradient of the exact distance: they match central differences of the exact values,
+    for index points touching (2 um) and hovering (0.3 mm) over random places inside
+    faces. With the default contact normal, which the frames keep either way, the rows are
+    off by the angle between it and the face's normal."""
+    from stocs_pin.geometry import shapes
+    from stocs_pin.geometry.exact import MeshDistance
+    from stocs_pin.geometry.grid import GridSDF
+
+    sphere = shapes.icosphere(0.05, subdivisions=3)
+    env = GridSDF.from_mesh(sphere, 0.01, use_cache=False).attach_mesh(sphere.vertices, sphere.faces)
+    rng = np.random.default_rng(3)
+    pb = random_problem(env, rng)
+    counts = (2, 0, 3, 1)
+    n = sum(counts)
+    # Index points just outside random places well inside random faces, in the object
+    # frame of the identity pose (set below).
+    faces = rng.choice(len(sphere.faces), n, replace=False)
+    bary = rng.dirichlet([4.0, 4.0, 4.0], n)
+    on_face = np.einsum("nk,nkj->nj", bary, sphere.vertices[sphere.faces[faces]])
+    normal = MeshDistance(sphere.vertices, sphere.faces).face_normals[faces]
+    height = np.where(np.arange(n) % 2 == 0, 2e-6, 3e-4)
+    points = np.split(on_face + height[:, None] * normal, np.cumsum(counts)[:-1])
+    errors = {}
+    for mode in ("exact", "contact"):
+        mpcc = InnerMPCC(pb, points, distance_gradient=mode)
+        it, ws = random_iterate(mpcc, rng)
+        it.rotations[:] = np.eye(3)
+        it.positions[:] = 0.0
+        mpcc.refresh_frames(ws, it)
+        np.testing.assert_allclose(mpcc.contact_distances(mpcc.world_points(it))[0], height, atol=1e-9)
+        # The frames keep the contact normal, which is not the faces' normal.
+        turn = np.arccos(np.clip(np.einsum("ij,ij->i", ws.normals, normal), -1.0, 1.0))
+        assert turn.max() > 5e-3
+        rows = mpcc.rows["distance_slack"].indices
+        _, J_eq, _, _, _, _ = mpcc.linearize(ws, it, 1e-3)
+
+        def distance_rows(step, mpcc=mpcc, ws=ws, it=it, rows=rows):
+            return mpcc.evaluate(ws, mpcc.retract(it, step, 1.0), 1e-3)[0][rows]
+
+        errors[mode] = relative_error(J_eq.toarray()[rows], central_jacobian(distance_rows, mpcc.layout.size, h=1e-7))
+    assert errors["exact"] <= 1e-6
+    assert errors["contact"] > 1e-3
+
+
+def test_distance_gradient_is_validated():
+    from stocs_pin.stocs import StocsOptions
+
+    rng = np.random.default_rng(0)
+    pb = random_problem(HalfSpace(), rng)
+    with pytest.raises(ValueError, match="distance_gradient must be one of 'contact', 'exact', got 'face'"):
+        InnerMPCC(pb, [np.zeros((0, 3))] * pb.n_steps, distance_gradient="face")
+    with pytest.raises(ValueError, match="distance_gradient must be one of 'contact', 'exact', got 'smooth'"):
+        StocsOptions(distance_gradient="smooth")
