@@ -82,8 +82,9 @@ def solve_digest(problem, cloud, options, object_mesh=None, environment_parts=()
     (:func:`~stocs_pin.provenance.problem_digest`), the environment's fields as the solver
     sees them (a baked grid's shape, resolution and origin), the robot force limit, the
     object's size (the solver's length and speed scales), the object mesh and the options,
-    except ``time_limit``, ``max_outer_iterations`` and the verbosity."""
-    opts = replace(options, time_limit=None, max_outer_iterations=1, verbose=False,
+    except ``time_limit``, ``max_outer_iterations``, the verbosity and
+    ``exact_gradient_retry`` (which decides whether another loop runs, not this one's course)."""
+    opts = replace(options, time_limit=None, max_outer_iterations=1, verbose=False, exact_gradient_retry=True,
                    sqp=replace(options.sqp, verbose=False))
     h = hashlib.sha256(problem_digest(problem, cloud, environment_parts, object_mesh).encode())
     h.update(json.dumps(options_as_dict(opts), sort_keys=True).encode())

@@ -57,12 +57,12 @@ def _solve(args) -> int:
     if args.resume and args.checkpoint is None:
         raise ValueError("--resume needs --checkpoint FILE, the checkpoint to continue from")
     task = _load_task(args.task, seed=args.seed)
-    limits = {"time_limit": args.time_limit}
+    overrides = {"time_limit": args.time_limit}
     if args.max_outer is not None:
-        limits["max_outer_iterations"] = args.max_outer
+        overrides["max_outer_iterations"] = args.max_outer
     if args.distance_gradient is not None:
-        limits["distance_gradient"] = args.distance_gradient
-    options = stocs_options_for(task, OracleKind.parse(args.oracle), verbose=not args.quiet, **limits)
+        overrides["distance_gradient"] = args.distance_gradient
+    options = stocs_options_for(task, OracleKind.parse(args.oracle), verbose=not args.quiet, **overrides)
     if not args.quiet:
         seed = f", seed {task.seed}" if task.seed is not None else ""
         limit = f", time limit {args.time_limit:g} s" if args.time_limit is not None else ""
@@ -387,10 +387,12 @@ def build_parser() -> argparse.ArgumentParser:
                           "(exit code 1) and reports its last plan, checked (default: none)")
     sol.add_argument("--max-outer", type=_positive(int), default=None, metavar="N",
                      help="outer iteration cap (default: StocsOptions' 20)")
+    # The choices of mpcc.DISTANCE_GRADIENTS, written out to keep the CLI's imports light
+    # (tests/test_cli_options.py checks that the parser accepts each).
     sol.add_argument("--distance-gradient", choices=("contact", "exact"), default=None,
                      help="linearise the contact distances on meshes with the smoothed contact "
-                          "normal (contact, the default) or the faces' own normals (exact: for "
-                          "objects sliding on scanned, faceted surfaces; see StocsOptions)")
+                          "normal (contact) or the distance's own gradient (exact); default: "
+                          "contact, retried with exact if it fails (StocsOptions)")
     sol.add_argument("--seed", type=_nonnegative_int, default=None, metavar="N",
                      help="point-cloud sampling seed, replacing the task file's [object] seed "
                           "(mesh objects only; default: the file's, else 0)")

@@ -50,13 +50,21 @@ from .constraints import ANG, DX, INF, OMEGA, VEL, RowLayout, skew
 from .geometry.sdf import exact_by_part
 from .problem import TrajectoryProblem
 
-__all__ = ["DISTANCE_GRADIENTS", "INF", "InnerMPCC", "Iterate", "MPCCWorkspace", "VariableLayout", "helper_axes", "pyramid_edges",
-           "skew", "tangent_basis"]
+__all__ = ["DISTANCE_GRADIENTS", "INF", "InnerMPCC", "Iterate", "MPCCWorkspace", "VariableLayout",
+           "check_distance_gradient", "helper_axes", "pyramid_edges", "skew", "tangent_basis"]
 
 STEP_HEADER = 12  # per-step block: pose step (dx, omega), then twist (v, w)
 
 #: The linearisations of the distance rows (:class:`InnerMPCC`'s ``distance_gradient``).
 DISTANCE_GRADIENTS = ("contact", "exact")
+
+
+def check_distance_gradient(value) -> str:
+    """``value`` if it is one of :data:`DISTANCE_GRADIENTS`, else a ValueError naming it."""
+    if value not in DISTANCE_GRADIENTS:
+        raise ValueError(f"distance_gradient must be one of {', '.join(map(repr, DISTANCE_GRADIENTS))}, "
+                         f"got {value!r}")
+    return value
 
 
 #: Added to ``|n|`` before choosing a tangent basis's helper axis (the world axis least
@@ -322,20 +330,19 @@ class InnerMPCC:
             in a corner pushes on the floor and on the wall, each contact with its own
             non-penetration constraint, force, friction pyramid and complementarity.
         distance_gradient: how the distance rows are linearised on a mesh (the values are
-            the exact distances either way): ``"contact"`` (default) with the contact
-            normal, the frames' normal, interpolated across smooth edges and rounded at
-            convex creases within 1 mm; ``"exact"`` with the gradient of the exact distance
-            (the nearest face's normal within ``exact.FACE_BLEND`` outside, the direction
-            from the nearest point beyond), which the face-normal pass always uses
+            the exact distances either way; the two differ only within about 1 mm of the
+            surface, ``exact.MeshDistance.signed``): ``"contact"`` (default) with the
+            gradient blended into the contact normal, the frames' normal, interpolated
+            across smooth edges and rounded at convex creases; ``"exact"`` with the
+            gradient of the distance itself (blended into the nearest face's normal only
+            within ``exact.FACE_BLEND`` outside), which the face-normal pass always uses
             (:attr:`StocsOptions.distance_gradient <stocs_pin.stocs.StocsOptions>`).
     """
 
     def __init__(self, problem: TrajectoryProblem, index_points: list[np.ndarray],
                  frame_derivatives: bool = False, parts: list[np.ndarray] | None = None,
                  distance_gradient: str = "contact"):
-        if distance_gradient not in DISTANCE_GRADIENTS:
-            raise ValueError(f"distance_gradient must be one of {', '.join(map(repr, DISTANCE_GRADIENTS))}, "
-                             f"got {distance_gradient!r}")
+        check_distance_gradient(distance_gradient)
         if len(index_points) != problem.n_steps:
             raise ValueError(
                 f"index_points must have one entry per time step ({problem.n_steps}), "

@@ -40,9 +40,9 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .checkpoint import LoopState, load_checkpoint, save_checkpoint, solve_digest
+from .checkpoint import LoopState, checkpoint_path, load_checkpoint, save_checkpoint, solve_digest
 from .fileio import load_pair, pack_nested, pack_ragged, save_pair, unpack_nested, unpack_ragged
-from .mpcc import DISTANCE_GRADIENTS, InnerMPCC, Iterate
+from .mpcc import InnerMPCC, Iterate, check_distance_gradient
 from .oracle import ClosestPoints, OracleOptions, select, support_points
 from .problem import TrajectoryProblem
 from .provenance import Provenance
@@ -166,16 +166,34 @@ class StocsOptions:
             all 31 tasks and on other cloud seeds). False ends the loop there, as the paper's.
             Default True.
         distance_gradient: how the inner problem linearises its distance rows on mesh
-            environments (:class:`~stocs_pin.mpcc.InnerMPCC`): ``"contact"`` with the
-            contact normal, smoothed across smooth edges like the friction frames (the
+            environments (:class:`~stocs_pin.mpcc.InnerMPCC`; the two differ only within
+            about 1 mm of a mesh): ``"contact"`` with the contact normal, smoothed across
+            smooth edges and rounded at convex creases like the friction frames (the
             default); ``"exact"`` with the gradient of the exact distance, the faces' own
-            normals, the friction frames keeping the smoothed one. On a faceted surface the
-            two differ by up to the facets' angle (a scanned table: 14 mrad median), so the
-            default linearises the gap of a contact that slides 1 cm along a face about
-            0.14 mm wrong, where the tight stages want micrometres. ``"exact"`` then
-            helps: box_push and box_pivot on a scanned table (README, Scanned table tops). It hurts
-            contacts that roll across facets or meet creases: fractal_sphere and sofa_pillow
-            fail with it. Primitives have one gradient, so either is the same there.
+            normals on the faces, the friction frames keeping the smoothed one. On a
+            faceted surface the two differ by up to the facets' angle (on a scanned table
+            the contact normal lies 14 mrad, median, off its face's), so the default
+            linearises the gap of a contact that slides 1 cm along a face about 0.14 mm
+            wrong, where the tight stages want micrometres. ``"exact"`` then helps:
+            box_push and box_pivot on a scanned table (README, Scanned table tops). It
+            hurts contacts that roll across facets or meet creases: fractal_sphere and
+            sofa_pillow fail with it. Primitives have one gradient, so either is the same
+            there. See also ``exact_gradient_retry``.
+        exact_gradient_retry: when a solve with ``distance_gradient="contact"`` ends
+            without a successful plan (other than by its time limit) on an environment with
+            mesh parts (:attr:`~stocs_pin.geometry.sdf.SignedDistanceField.smoothed_normals`),
+            the whole loop runs once more with ``"exact"``, within the time left. The
+            result is the retry's if it succeeds, else the first attempt's; either way its
+            ``iterations`` hold both attempts' outer iterations (each with its
+            ``distance_gradient``), ``time`` both attempts' time, and the message says that
+            it retried. With a checkpoint the retry writes its own next to it (``.exact``
+            before ``.npz``), and a resumed solve resumes it. Measured (README, Scanned
+            table tops): of the held-out tasks the default fails on meshes, box_bowl turned
+            by 90 deg, box_ledge on an 8 mm grid, box_push (cloud seed 3) and box_pivot
+            (seed 2) on the scanned table succeed so; edge_wall_slide turned by 30 deg,
+            ltool_rotate on the scanned table, box_pivot (seed 3) there and fractal_koala
+            do not. Plans that succeed the first time are unchanged. False: one attempt.
+            Default True.
         time_limit: wall-clock budget of the loop, s, or None (no limit, the default). It
             is checked after every accepted SQP step (through the SQP ``interrupt`` hook)
             and after every outer iteration; a solve that reaches it stops with status
@@ -199,6 +217,7 @@ class StocsOptions:
     resume_relaxed: bool = True
     tight_restart: bool = True
     distance_gradient: str = "contact"
+    exact_gradient_retry: bool = True
     time_limit: float | None = None
     verbose: bool = False
 
@@ -210,9 +229,7 @@ class StocsOptions:
             raise ValueError(f"exchange_penetration must be > 0, got {self.exchange_penetration}")
         if self.support_points < 0:
             raise ValueError(f"support_points must be >= 0, got {self.support_points}")
-        if self.distance_gradient not in DISTANCE_GRADIENTS:
-            raise ValueError(f"distance_gradient must be one of {', '.join(map(repr, DISTANCE_GRADIENTS))}, "
-                             f"got {self.distance_gradient!r}")
+        check_distance_gradient(self.distance_gradient)
         if self.inner_iterations_growth < 0:
             raise ValueError(f"inner_iterations_growth must be >= 0, got {self.inner_iterations_growth}")
         if not self.penetration_tolerance > 0:
@@ -248,6 +265,9 @@ class OuterIterationLog:
     """For an inner solve that ended relaxed, considered for the tight restart
     (``StocsOptions.tight_restart``): which pairs kept it from tightening
     (:meth:`stocs_pin.sqp.SQPSolver.infeasibility_certificate`), else None."""
+    distance_gradient: str = "contact"
+    """How this outer iteration's inner problem linearised its distance rows
+    (:attr:`StocsOptions.distance_gradient`; ``"exact"`` in a retry)."""
 
 
 @dataclass
@@ -450,7 +470,8 @@ def solve(
         checkpoint: a file (``.npz`` appended unless it ends so): the loop's state is
             written there (one NumPy archive, replaced atomically, no pickle) before every
             outer iteration after the first, and when the time limit stops the loop or the
-            outer-iteration cap ends it unfinished (:mod:`stocs_pin.checkpoint`).
+            outer-iteration cap ends it unfinished (:mod:`stocs_pin.checkpoint`); a retry
+            (:attr:`StocsOptions.exact_gradient_retry`) writes its own, ``.exact.npz``.
         resume: continue from ``checkpoint``, which must exist and be of this solve (the
             same problem, cloud, mesh, parts and options; the time limit, which counts the
             time already spent, and the outer-iteration cap may differ). A solve killed
@@ -461,6 +482,55 @@ def solve(
             of 1, so a resume with a higher cap re-runs that iteration and goes on, and one
             with the same cap gives the same answer.)
     """
+    opts = options or StocsOptions()
+    kwargs = dict(object_mesh=object_mesh, environment_parts=environment_parts, progress=progress)
+    first = _solve_once(problem, cloud, opts, checkpoint=checkpoint, resume=resume, **kwargs)
+    if (first.success or first.status == TIME_LIMIT or not opts.exact_gradient_retry
+            or opts.distance_gradient == "exact" or not problem.environment.smoothed_normals):
+        return first
+    left = None if opts.time_limit is None else opts.time_limit - first.time
+    if left is not None and left <= 0.0:
+        return first
+    if opts.verbose:
+        log.info("      %s: the loop starts again with the exact distance gradient", first.status)
+    retry_checkpoint = None
+    if checkpoint is not None:
+        path = checkpoint_path(checkpoint)
+        retry_checkpoint = path.with_name(path.name.removesuffix(".npz") + ".exact.npz")
+    second = _solve_once(problem, cloud, replace(opts, distance_gradient="exact", time_limit=left),
+                         checkpoint=retry_checkpoint, resume=resume and retry_checkpoint is not None
+                         and retry_checkpoint.exists(), **kwargs)
+    return _retried(first, second)
+
+
+def _retried(first: StocsResult, second: StocsResult) -> StocsResult:
+    """The result of a solve retried with the exact distance gradient
+    (:attr:`StocsOptions.exact_gradient_retry`): the retry's plan if it succeeded, else the
+    first attempt's, with both attempts' outer iterations and time."""
+    start = len(first.iterations) + 1
+    retry_logs = [replace(entry, iteration=k) for k, entry in enumerate(second.iterations, start)]
+    chosen = second if second.success else first
+    if second.success:
+        message = (f"{second.message} (with the exact distance gradient; the first attempt, with the "
+                   f"contact normal: {first.status}: {first.message})")
+    else:
+        message = f"{first.message}; retried with the exact distance gradient: {second.status}: {second.message}"
+    return replace(chosen, message=message, iterations=first.iterations + retry_logs,
+                   time=first.time + second.time)
+
+
+def _solve_once(
+    problem: TrajectoryProblem,
+    cloud: np.ndarray,
+    options: StocsOptions | None = None,
+    *,
+    object_mesh=None,
+    environment_parts=(),
+    progress: Callable[[OuterIterationLog, int], None] | None = None,
+    checkpoint: str | os.PathLike | None = None,
+    resume: bool = False,
+) -> StocsResult:
+    """One run of the STOCS loop with ``options`` as they are (:func:`solve`)."""
     opts = options or StocsOptions()
     cloud = np.ascontiguousarray(cloud, dtype=np.float64)
     if cloud.ndim != 2 or cloud.shape[1] != 3 or len(cloud) == 0:
@@ -593,7 +663,7 @@ def solve(
         logs.append(OuterIterationLog(
             k, float(np.mean([len(i) for i in index_sets])), sqp_res.iterations, sqp_res.status.value,
             penetration, r.complementarity, max(r.balance_force, r.balance_torque),
-            time.perf_counter() - t_iter,
+            time.perf_counter() - t_iter, distance_gradient=opts.distance_gradient,
         ))
         logs[-1].qps = list(sqp_res.log)
         if progress is not None:
@@ -678,7 +748,7 @@ def solve(
 
 
 def _inner_problem(problem: TrajectoryProblem, cloud: np.ndarray, contact_sets, n_parts: int,
-                   distance_gradient: str = "contact") -> InnerMPCC:
+                   distance_gradient: str) -> InnerMPCC:
     """The inner MPCC of coded contact sets (``cloud index * n_parts + part``)."""
     points = [cloud[c // n_parts] for c in contact_sets]
     return InnerMPCC(problem, points, parts=[c % n_parts for c in contact_sets] if n_parts > 1 else None,
@@ -846,7 +916,8 @@ def _chained(first: SQPResult, second: SQPResult) -> SQPResult:
 def _fresh_start(problem: TrajectoryProblem, cloud: np.ndarray, mpcc: InnerMPCC, n_parts: int):
     """The iterate (and workspace) of ``mpcc`` that the loop's first inner solve starts from:
     the interpolated poses, with each step's weight shared by its index points."""
-    empty = _inner_problem(problem, cloud, [np.zeros(0, dtype=np.int64)] * problem.n_steps, n_parts)
+    empty = _inner_problem(problem, cloud, [np.zeros(0, dtype=np.int64)] * problem.n_steps, n_parts,
+                           mpcc.distance_gradient)
     empty_ws = empty.new_workspace()
     return mpcc.transfer(empty, empty_ws, empty.initial_iterate(empty_ws))
 

@@ -157,8 +157,10 @@ def test_checkpoint_names_and_digest():
     def digest(problem=task.problem, opts=options):
         return solve_digest(problem, task.points, opts, task.mesh, task.environment_parts)
 
-    assert digest() == digest(opts=replace(options, time_limit=5.0, max_outer_iterations=3, verbose=True))
+    assert digest() == digest(opts=replace(options, time_limit=5.0, max_outer_iterations=3, verbose=True,
+                                           exact_gradient_retry=False))
     assert digest() != digest(opts=replace(options, inner_iterations=3))
+    assert digest() != digest(opts=replace(options, distance_gradient="exact"))  # a retry's own checkpoint
     assert digest() != digest(problem=replace(task.problem, robot_force_limit=np.full(task.problem.n_steps, 5.0)))
 
 

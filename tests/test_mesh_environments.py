@@ -255,13 +255,13 @@ def test_on_a_coarse_grid_the_corner_push_loads_and_converges(load_tool, tmp_pat
     assert phys.passes(), phys.failures()
 
 
-def test_on_a_scanned_table_the_exact_distance_gradient_pivots_the_box(load_tool, tmp_path):
+def test_on_a_scanned_table_the_retry_with_the_exact_gradient_pivots_the_box(load_tool, tmp_path):
     """box_pivot on the scanned table of tools/task_variants.py (``scan``: 1.7 cm cells,
-    0.2 mm height noise, start and goal settled), cloud seed 2, with
-    ``distance_gradient="exact"``: the distance rows linearised with the faces' own normals.
-    The facets' normals differ from the smoothed contact normal by 14 mrad (median), and
-    with the default linearisation this solve ends relaxed after 56 QPs (README, Scanned
-    table tops). The plan passes the check, the Coal mesh-level one included."""
+    0.2 mm height noise, start and goal settled), cloud seed 2. With the distance rows
+    linearised with the smoothed contact normal the loop ends relaxed (the facets' normals
+    lie 14 mrad, median, off it); the retry with ``distance_gradient="exact"``
+    (``StocsOptions.exact_gradient_retry``) plans it, and the plan passes the check, the
+    Coal mesh-level one included. Both attempts are in the result's log."""
     import tomllib
 
     from stocs_pin.tasks import builtin_tasks, load_task
@@ -274,9 +274,13 @@ def test_on_a_scanned_table_the_exact_distance_gradient_pivots_the_box(load_tool
     path.write_text(tool.to_toml(data))
     task = load_task(path, seed=2)
     assert [p.kind for p in task.environment_parts] == ["mesh"]
-    options = stocs_options_for(task, distance_gradient="exact")
+    options = stocs_options_for(task)
     result = solve_task(task, options)
     assert result.success, result.message
+    gradients = [it.distance_gradient for it in result.iterations]
+    assert gradients[0] == "contact" and gradients[-1] == "exact"
+    assert [it.iteration for it in result.iterations] == list(range(1, len(gradients) + 1))
+    assert "with the exact distance gradient; the first attempt, with the contact normal: " in result.message
     assert result.verification["mesh_penetration"] <= options.penetration_tolerance
     phys = check(task.problem, result, task.points, options)
     assert phys.passes(), phys.failures()

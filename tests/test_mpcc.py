@@ -221,18 +221,22 @@ def test_jacobians_with_one_contact_per_environment_part(frame_derivatives):
 
 
 def test_exact_distance_gradient_linearises_the_distance_rows_on_a_faceted_mesh():
-    """On a tessellated sphere (every edge smooth, so the contact normal is interpolated
-    across the faces) ``distance_gradient="exact"`` linearises the distance rows with the
-    gradient of the exact distance: they match central differences of the exact values,
-    for index points touching (2 um) and hovering (0.3 mm) over random places inside
-    faces. With the default contact normal, which the frames keep either way, the rows are
-    off by the angle between it and the face's normal."""
+    """On a finely tessellated sphere, whose edges are all smooth (below
+    SMOOTH_EDGE_ANGLE, so the contact normal is interpolated across the faces, Phong),
+    ``distance_gradient="exact"`` linearises the distance rows with the gradient of the
+    exact distance: they match central differences of the exact values, for index points
+    touching (2 um) and hovering (0.3 mm) over random places inside faces. With the
+    default contact normal, which the frames keep either way, the rows are off by the
+    angle between it and the face's normal."""
     from stocs_pin.geometry import shapes
-    from stocs_pin.geometry.exact import MeshDistance
+    from stocs_pin.geometry.exact import SMOOTH_EDGE_ANGLE
     from stocs_pin.geometry.grid import GridSDF
 
-    sphere = shapes.icosphere(0.05, subdivisions=3)
+    sphere = shapes.icosphere(0.05, subdivisions=5)
     env = GridSDF.from_mesh(sphere, 0.01, use_cache=False).attach_mesh(sphere.vertices, sphere.faces)
+    dist = env.exact
+    dihedral = np.arccos(np.clip(np.einsum("fj,fej->fe", dist.face_normals, dist.across_normals), -1, 1))
+    assert dihedral.max() < SMOOTH_EDGE_ANGLE
     rng = np.random.default_rng(3)
     pb = random_problem(env, rng)
     counts = (2, 0, 3, 1)
@@ -242,7 +246,7 @@ def test_exact_distance_gradient_linearises_the_distance_rows_on_a_faceted_mesh(
     faces = rng.choice(len(sphere.faces), n, replace=False)
     bary = rng.dirichlet([4.0, 4.0, 4.0], n)
     on_face = np.einsum("nk,nkj->nj", bary, sphere.vertices[sphere.faces[faces]])
-    normal = MeshDistance(sphere.vertices, sphere.faces).face_normals[faces]
+    normal = dist.face_normals[faces]
     height = np.where(np.arange(n) % 2 == 0, 2e-6, 3e-4)
     points = np.split(on_face + height[:, None] * normal, np.cumsum(counts)[:-1])
     errors = {}
@@ -253,9 +257,10 @@ def test_exact_distance_gradient_linearises_the_distance_rows_on_a_faceted_mesh(
         it.positions[:] = 0.0
         mpcc.refresh_frames(ws, it)
         np.testing.assert_allclose(mpcc.contact_distances(mpcc.world_points(it))[0], height, atol=1e-9)
-        # The frames keep the contact normal, which is not the faces' normal.
+        # The frames keep the contact normal, which is not the faces' normal (at most
+        # points: only at a face's centroid would the two agree).
         turn = np.arccos(np.clip(np.einsum("ij,ij->i", ws.normals, normal), -1.0, 1.0))
-        assert turn.max() > 5e-3
+        assert np.count_nonzero(turn > 2e-3) >= 4
         rows = mpcc.rows["distance_slack"].indices
         _, J_eq, _, _, _, _ = mpcc.linearize(ws, it, 1e-3)
 

@@ -507,3 +507,69 @@ def test_mesh_refinement_adds_each_sample_once():
     near_corner = {t for t, s in enumerate(new_sets) if any(np.allclose(grown[i], corner) for i in s[2:])}
     smoothing = options.oracle.time_smoothing if options.oracle.kind.time_smoothing else 0
     assert near_corner == set(range(3 - smoothing, 4 + smoothing + 1))
+
+
+def test_the_exact_gradient_retry_runs_only_after_a_failure_on_a_mesh(monkeypatch, tmp_path):
+    """StocsOptions.exact_gradient_retry: the loop runs again with the exact distance
+    gradient only when the first attempt failed (not by its time limit) on an environment
+    with mesh parts, within the time left, with its own checkpoint; the result is the
+    retry's if it succeeded, else the first's, with both attempts' log and time. The loop
+    itself is replaced by a stand-in here (the real retry: tests/test_mesh_environments.py)."""
+    import stocs_pin.stocs as stocs
+
+    base = solve_task(load_builtin("box_push"))
+    mesh = load_builtin("box_board")  # a mesh environment
+    assert mesh.problem.environment.smoothed_normals and not base.iterations[0].distance_gradient == "exact"
+    calls, outcome = [], {}
+
+    def once(problem, cloud, options, *, checkpoint=None, resume=False, **kwargs):
+        calls.append((options.distance_gradient, options.time_limit, checkpoint, resume))
+        status = outcome[options.distance_gradient]
+        logs = [replace(it, iteration=k, distance_gradient=options.distance_gradient)
+                for k, it in enumerate(base.iterations * 2, start=1)]
+        return replace(base, success=status == "converged", status=status, message=f"{status} here",
+                       iterations=logs, time=2.0)
+
+    monkeypatch.setattr(stocs, "_solve_once", once)
+    opts = stocs_options_for(mesh, time_limit=10.0)
+    ckpt = tmp_path / "run"
+
+    outcome.update(contact="check_failed", exact="converged")
+    result = solve(mesh.problem, mesh.points, opts, checkpoint=ckpt)
+    assert calls == [("contact", 10.0, ckpt, False), ("exact", 8.0, tmp_path / "run.exact.npz", False)]
+    assert result.success and result.time == 4.0
+    assert [it.distance_gradient for it in result.iterations] == ["contact"] * 2 + ["exact"] * 2
+    assert [it.iteration for it in result.iterations] == [1, 2, 3, 4]
+    assert result.message == ("converged here (with the exact distance gradient; the first attempt, with the "
+                              "contact normal: check_failed: check_failed here)")
+
+    calls.clear()
+    outcome.update(exact="relaxed")
+    result = solve(mesh.problem, mesh.points, opts)
+    assert [c[0] for c in calls] == ["contact", "exact"]
+    assert not result.success and result.status == "check_failed" and result.time == 4.0
+    assert result.message == "check_failed here; retried with the exact distance gradient: relaxed: relaxed here"
+
+    # A resumed solve resumes the retry from its own checkpoint, if there is one.
+    calls.clear()
+    (tmp_path / "run.exact.npz").write_bytes(b"")
+    solve(mesh.problem, mesh.points, opts, checkpoint=ckpt, resume=True)
+    assert calls == [("contact", 10.0, ckpt, True), ("exact", 8.0, tmp_path / "run.exact.npz", True)]
+
+    # No retry: a success, the time limit, no time left, a primitive environment, the
+    # option off, or the exact gradient already.
+    for status, problem, options in [
+        ("converged", mesh.problem, opts),
+        ("time_limit", mesh.problem, opts),
+        ("check_failed", mesh.problem, replace(opts, time_limit=2.0)),
+        ("check_failed", load_builtin("box_push").problem, opts),
+        ("check_failed", mesh.problem, replace(opts, exact_gradient_retry=False)),
+    ]:
+        calls.clear()
+        outcome.update(contact=status)
+        solve(problem, mesh.points, options)
+        assert len(calls) == 1, (status, options)
+    calls.clear()
+    outcome.update(exact="check_failed")
+    solve(mesh.problem, mesh.points, replace(opts, distance_gradient="exact"))
+    assert [c[0] for c in calls] == ["exact"]

@@ -234,6 +234,11 @@ class GridSDF(SignedDistanceField):
 
     # ------------------------------------------------------------------ properties
     @property
+    def smoothed_normals(self) -> bool:
+        """True with a mesh attached (:meth:`evaluate_exact` answers with its contact normals)."""
+        return self.exact is not None
+
+    @property
     def values(self) -> np.ndarray:
         """(nx, ny, nz) read-only node values, metres."""
         return self._values

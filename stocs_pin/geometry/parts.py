@@ -312,6 +312,10 @@ class MeshPatch(SignedDistanceField):
     def evaluate_exact(self, points, face_normals: bool = False):
         return self.evaluate(points, face_normals)
 
+    @property
+    def smoothed_normals(self) -> bool:
+        return True
+
     def distance(self, points):
         return self.evaluate(points)[0]
 
@@ -347,6 +351,10 @@ class MeshPartition(SignedDistanceField):
 
     def evaluate_exact(self, points, face_normals: bool = False):
         return self.whole.evaluate_exact(points, face_normals)
+
+    @property
+    def smoothed_normals(self) -> bool:
+        return self.whole.smoothed_normals
 
     def hessian(self, points):
         return self.whole.hessian(points)

@@ -262,6 +262,13 @@ class SignedDistanceField(abc.ABC):
         return self.distance(points)
 
     @property
+    def smoothed_normals(self) -> bool:
+        """Whether the gradient of :meth:`evaluate_exact` near the surface can differ from
+        the exact distance's own (``face_normals=True``): a mesh, whose contact normal is
+        interpolated across smooth edges and rounded at convex creases. Primitives: False."""
+        return False
+
+    @property
     def contact_parts(self) -> tuple[SignedDistanceField, ...]:
         """The parts a contact can be made with, each with its own non-penetration
         constraint, force and friction pyramid (:class:`~stocs_pin.mpcc.InnerMPCC`): the
@@ -547,6 +554,10 @@ class Union(SignedDistanceField):
     @property
     def lipschitz(self) -> float:
         return max(part.lipschitz for part in self.parts)
+
+    @property
+    def smoothed_normals(self) -> bool:
+        return any(part.smoothed_normals for part in self.parts)
 
     @property
     def resolution(self) -> float:
