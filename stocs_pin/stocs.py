@@ -483,7 +483,7 @@ def solve(
             with the same cap gives the same answer.)
     """
     opts = options or StocsOptions()
-    kwargs = dict(object_mesh=object_mesh, environment_parts=environment_parts, progress=progress)
+    kwargs = {"object_mesh": object_mesh, "environment_parts": environment_parts, "progress": progress}
     first = _solve_once(problem, cloud, opts, checkpoint=checkpoint, resume=resume, **kwargs)
     if (first.success or first.status == TIME_LIMIT or not opts.exact_gradient_retry
             or opts.distance_gradient == "exact" or not problem.environment.smoothed_normals):

@@ -515,11 +515,11 @@ def test_the_exact_gradient_retry_runs_only_after_a_failure_on_a_mesh(monkeypatc
     with mesh parts, within the time left, with its own checkpoint; the result is the
     retry's if it succeeded, else the first's, with both attempts' log and time. The loop
     itself is replaced by a stand-in here (the real retry: tests/test_mesh_environments.py)."""
-    import stocs_pin.stocs as stocs
+    from stocs_pin import stocs
 
     base = solve_task(load_builtin("box_push"))
     mesh = load_builtin("box_board")  # a mesh environment
-    assert mesh.problem.environment.smoothed_normals and not base.iterations[0].distance_gradient == "exact"
+    assert mesh.problem.environment.smoothed_normals and not load_builtin("box_push").problem.environment.smoothed_normals
     calls, outcome = [], {}
 
     def once(problem, cloud, options, *, checkpoint=None, resume=False, **kwargs):
