@@ -1,5 +1,6 @@
-"""`stocs-pin solve` options users reach for: --time-limit, --max-outer, --seed, and -q / -v
-after the subcommand as well as before; exit codes and --help."""
+"""`stocs-pin solve` options users reach for: --time-limit, --max-outer, --seed,
+--distance-gradient, and -q / -v after the subcommand as well as before; exit codes and
+--help."""
 
 from __future__ import annotations
 
@@ -18,7 +19,8 @@ def test_solve_help_lists_the_options(capsys):
         main(["solve", "--help"])
     assert exc.value.code == 0
     out = capsys.readouterr().out
-    for flag in ("--time-limit SECONDS", "--max-outer N", "--seed N", "-q, --quiet", "-v, --verbose"):
+    for flag in ("--time-limit SECONDS", "--max-outer N", "--seed N", "--distance-gradient {contact,exact}",
+                 "-q, --quiet", "-v, --verbose"):
         assert flag in out, flag
     assert "exit codes" in out
 
