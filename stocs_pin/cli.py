@@ -392,14 +392,16 @@ def build_parser() -> argparse.ArgumentParser:
     sol.add_argument("--distance-gradient", choices=("contact", "exact"), default=None,
                      help="linearise the contact distances on meshes with the smoothed contact "
                           "normal (contact) or the distance's own gradient (exact); default: "
-                          "contact, retried with exact if it fails (StocsOptions)")
+                          "contact, and a solve on a mesh that ends without a plan runs again "
+                          "with exact (StocsOptions.exact_gradient_retry)")
     sol.add_argument("--seed", type=_nonnegative_int, default=None, metavar="N",
                      help="point-cloud sampling seed, replacing the task file's [object] seed "
                           "(mesh objects only; default: the file's, else 0)")
     sol.add_argument("--checkpoint", type=Path, default=None, metavar="FILE",
                      help="write the solve's state to FILE (.npz appended unless given) before each "
                           "outer iteration after the first, atomically, so that a stopped solve can "
-                          "be continued")
+                          "be continued (a retry with the exact distance gradient writes its own, "
+                          "FILE.exact.npz)")
     sol.add_argument("--resume", action="store_true",
                      help="continue the solve saved in --checkpoint FILE (the same task, seed and "
                           "oracle; --time-limit counts the time already spent)")

@@ -179,20 +179,24 @@ class StocsOptions:
             hurts contacts that roll across facets or meet creases: fractal_sphere and
             sofa_pillow fail with it. Primitives have one gradient, so either is the same
             there. See also ``exact_gradient_retry``.
-        exact_gradient_retry: when a solve with ``distance_gradient="contact"`` ends
-            without a successful plan (other than by its time limit) on an environment with
-            mesh parts (:attr:`~stocs_pin.geometry.sdf.SignedDistanceField.smoothed_normals`),
-            the whole loop runs once more with ``"exact"``, within the time left. The
-            result is the retry's if it succeeds, else the first attempt's; either way its
-            ``iterations`` hold both attempts' outer iterations (each with its
-            ``distance_gradient``), ``time`` both attempts' time, and the message says that
-            it retried. With a checkpoint the retry writes its own next to it (``.exact``
-            before ``.npz``), and a resumed solve resumes it. Measured (README, Scanned
-            table tops): of the held-out tasks the default fails on meshes, box_bowl turned
-            by 90 deg, box_ledge on an 8 mm grid, box_push (cloud seed 3) and box_pivot
-            (seed 2) on the scanned table succeed so; edge_wall_slide turned by 30 deg,
-            ltool_rotate on the scanned table, box_pivot (seed 3) there and fractal_koala
-            do not. Plans that succeed the first time are unchanged. False: one attempt.
+        exact_gradient_retry: when a loop with ``distance_gradient="contact"`` ends without
+            a successful plan on an environment with mesh parts
+            (:attr:`~stocs_pin.geometry.sdf.SignedDistanceField.smoothed_normals`), the
+            loop runs once more with ``"exact"``, within the time left (not after a loop
+            stopped by its time limit or its outer-iteration cap, which can go on from its
+            checkpoint instead; each attempt has the cap). The result is the retry's plan if
+            it succeeds or is stopped by the time limit (status ``"time_limit"``), else the
+            first attempt's; either way its ``iterations`` hold both attempts' outer
+            iterations (the retry's numbered on, each with its ``distance_gradient``), its
+            ``time`` both attempts' time, and its message says that it retried; its
+            ``index_history`` is the chosen attempt's. With a checkpoint the retry writes
+            its own beside it (``.exact.npz`` for ``.npz``), and a resumed solve resumes it.
+            Measured (README, Scanned table tops): of the held-out tasks the default fails
+            on meshes, box_bowl turned by 90 deg, box_ledge on an 8 mm grid, box_push (cloud
+            seed 3) and box_pivot (seed 2) on the scanned table succeed so; edge_wall_slide
+            turned by 30 deg, ltool_rotate on the scanned table, box_pivot (seed 3) there
+            and fractal_koala do not. Plans that succeed the first time are unchanged.
+            False: one attempt (the paper's loop in the bench).
             Default True.
         time_limit: wall-clock budget of the loop, s, or None (no limit, the default). It
             is checked after every accepted SQP step (through the SQP ``interrupt`` hook)
@@ -290,7 +294,7 @@ class StocsResult:
     contact_indices: list[np.ndarray]  # per step: indices into solver_cloud() of the index set
     contact_points: list[np.ndarray]  # per step (n_t, 3) world points of the index set
     contact_forces: list[np.ndarray]  # per step (n_t, 3) world forces
-    index_history: list[list[np.ndarray]]  # per outer iteration, per step, indices into solver_cloud()
+    index_history: list[list[np.ndarray]]  # per outer iteration (of the attempt planned), per step, into solver_cloud()
     iterations: list[OuterIterationLog]
     penetration: float
     complementarity: float
@@ -483,37 +487,62 @@ def solve(
             with the same cap gives the same answer.)
     """
     opts = options or StocsOptions()
-    kwargs = {"object_mesh": object_mesh, "environment_parts": environment_parts, "progress": progress}
-    first = _solve_once(problem, cloud, opts, checkpoint=checkpoint, resume=resume, **kwargs)
-    if (first.success or first.status == TIME_LIMIT or not opts.exact_gradient_retry
-            or opts.distance_gradient == "exact" or not problem.environment.smoothed_normals):
+    kwargs = {"object_mesh": object_mesh, "environment_parts": environment_parts}
+    retries = (opts.exact_gradient_retry and opts.distance_gradient != "exact"
+               and problem.environment.smoothed_normals)
+    retry_opts = replace(opts, distance_gradient="exact")
+    first_file = retry_file = None
+    if checkpoint is not None:
+        first_file = checkpoint_path(checkpoint)
+        retry_file = first_file.with_name(first_file.name.removesuffix(".npz") + ".exact.npz")
+    resume_retry = bool(retries and resume and retry_file is not None and retry_file.exists())
+    if resume_retry:
+        # Refuse another solve's retry checkpoint now, not after the first attempt has run.
+        load_checkpoint(retry_file, solve_digest(problem, cloud, retry_opts, object_mesh, environment_parts))
+    elif retries and not resume and retry_file is not None:
+        retry_file.unlink(missing_ok=True)  # a previous solve's: this one starts over
+    # Without its own checkpoint the first attempt ended in its first outer iteration (the
+    # loop writes one before the second): it is run again from the start.
+    resume_first = resume and not (resume_retry and not first_file.exists())
+    t_start = time.perf_counter()
+    first = _solve_once(problem, cloud, opts, checkpoint=checkpoint, resume=resume_first, progress=progress,
+                        **kwargs)
+    # Only a loop that ended without a plan is retried; one stopped by its time limit or its
+    # outer-iteration cap can go on from its checkpoint instead.
+    if not retries or first.success or first.status in (TIME_LIMIT, Status.ITERATION_LIMIT.value):
         return first
-    left = None if opts.time_limit is None else opts.time_limit - first.time
-    if left is not None and left <= 0.0:
-        return first
+    left = None
+    if opts.time_limit is not None:
+        left = opts.time_limit - max(first.time, time.perf_counter() - t_start)  # with the check's time
+        if left <= 0.0:
+            return first
     if opts.verbose:
         log.info("      %s: the loop starts again with the exact distance gradient", first.status)
-    retry_checkpoint = None
-    if checkpoint is not None:
-        path = checkpoint_path(checkpoint)
-        retry_checkpoint = path.with_name(path.name.removesuffix(".npz") + ".exact.npz")
-    second = _solve_once(problem, cloud, replace(opts, distance_gradient="exact", time_limit=left),
-                         checkpoint=retry_checkpoint, resume=resume and retry_checkpoint is not None
-                         and retry_checkpoint.exists(), **kwargs)
-    return _retried(first, second)
+    offset = len(first.iterations)
+    retry_progress = None if progress is None else (
+        lambda entry, cap: progress(replace(entry, iteration=entry.iteration + offset), cap))
+    second = _solve_once(problem, cloud, replace(retry_opts, time_limit=left), checkpoint=retry_file,
+                         resume=resume_retry, progress=retry_progress, **kwargs)
+    return _retried(first, second, opts.time_limit)
 
 
-def _retried(first: StocsResult, second: StocsResult) -> StocsResult:
+def _retried(first: StocsResult, second: StocsResult, time_limit: float | None) -> StocsResult:
     """The result of a solve retried with the exact distance gradient
-    (:attr:`StocsOptions.exact_gradient_retry`): the retry's plan if it succeeded, else the
-    first attempt's, with both attempts' outer iterations and time."""
+    (:attr:`StocsOptions.exact_gradient_retry`): the retry's plan if it succeeded or was
+    stopped by the time limit (its last plan, as any solve so stopped), else the first
+    attempt's; with both attempts' outer iterations (the retry's numbered on) and time."""
     start = len(first.iterations) + 1
     retry_logs = [replace(entry, iteration=k) for k, entry in enumerate(second.iterations, start)]
-    chosen = second if second.success else first
+    first_account = f"the first attempt, with the contact normal: {first.status}: {first.message}"
     if second.success:
-        message = (f"{second.message} (with the exact distance gradient; the first attempt, with the "
-                   f"contact normal: {first.status}: {first.message})")
+        chosen, message = second, f"{second.message} (with the exact distance gradient; {first_account})"
+    elif second.status == TIME_LIMIT:
+        chosen = second
+        limit = "time limit" if time_limit is None else f"time limit of {time_limit:g} s"
+        message = (f"{limit} reached in the retry with the exact distance gradient, after "
+                   f"{len(second.iterations)} outer iterations ({first_account})")
     else:
+        chosen = first
         message = f"{first.message}; retried with the exact distance gradient: {second.status}: {second.message}"
     return replace(chosen, message=message, iterations=first.iterations + retry_logs,
                    time=first.time + second.time)

@@ -511,65 +511,93 @@ def test_mesh_refinement_adds_each_sample_once():
 
 def test_the_exact_gradient_retry_runs_only_after_a_failure_on_a_mesh(monkeypatch, tmp_path):
     """StocsOptions.exact_gradient_retry: the loop runs again with the exact distance
-    gradient only when the first attempt failed (not by its time limit) on an environment
-    with mesh parts, within the time left, with its own checkpoint; the result is the
-    retry's if it succeeded, else the first's, with both attempts' log and time. The loop
-    itself is replaced by a stand-in here (the real retry: tests/test_mesh_environments.py)."""
+    gradient only when the first attempt ended without a plan (not stopped by its time
+    limit or its outer-iteration cap) on an environment with mesh parts, within the time
+    left, with its own checkpoint; the result is the retry's if it succeeded or was
+    stopped by the time limit, else the first's, with both attempts' log and time. The
+    loop itself is replaced by a stand-in here (the real retry:
+    tests/test_mesh_environments.py)."""
     from stocs_pin import stocs
 
     base = solve_task(load_builtin("box_push"))
     mesh = load_builtin("box_board")  # a mesh environment
     assert mesh.problem.environment.smoothed_normals and not load_builtin("box_push").problem.environment.smoothed_normals
-    calls, outcome = [], {}
+    calls, outcome, seen = [], {}, []
 
-    def once(problem, cloud, options, *, checkpoint=None, resume=False, **kwargs):
+    def once(problem, cloud, options, *, checkpoint=None, resume=False, progress=None, object_mesh=None,
+             environment_parts=()):
+        assert object_mesh is mesh.mesh and environment_parts is mesh.environment_parts
         calls.append((options.distance_gradient, options.time_limit, checkpoint, resume))
         status = outcome[options.distance_gradient]
         logs = [replace(it, iteration=k, distance_gradient=options.distance_gradient)
                 for k, it in enumerate(base.iterations * 2, start=1)]
+        if progress is not None:
+            for entry in logs:
+                progress(entry, options.max_outer_iterations)
         return replace(base, success=status == "converged", status=status, message=f"{status} here",
-                       iterations=logs, time=2.0)
+                       iterations=logs, time=2.0, pose_array=base.pose_array + (options.distance_gradient == "exact"))
 
     monkeypatch.setattr(stocs, "_solve_once", once)
     opts = stocs_options_for(mesh, time_limit=10.0)
     ckpt = tmp_path / "run"
+    retry_file = tmp_path / "run.exact.npz"
+
+    def run(options=opts, problem=mesh.problem, **kwargs):
+        calls.clear()
+        return solve(problem, mesh.points, options, object_mesh=mesh.mesh,
+                     environment_parts=mesh.environment_parts, **kwargs)
 
     outcome.update(contact="check_failed", exact="converged")
-    result = solve(mesh.problem, mesh.points, opts, checkpoint=ckpt)
-    assert calls == [("contact", 10.0, ckpt, False), ("exact", 8.0, tmp_path / "run.exact.npz", False)]
+    retry_file.write_bytes(b"a previous solve's")
+    result = run(checkpoint=ckpt, progress=lambda entry, cap: seen.append((entry.iteration, entry.distance_gradient)))
+    assert not retry_file.exists()  # a fresh solve does not keep an older solve's retry checkpoint
+    assert calls == [("contact", 10.0, ckpt, False), ("exact", 8.0, retry_file, False)]
     assert result.success and result.time == 4.0
-    assert [it.distance_gradient for it in result.iterations] == ["contact"] * 2 + ["exact"] * 2
-    assert [it.iteration for it in result.iterations] == [1, 2, 3, 4]
+    np.testing.assert_array_equal(result.pose_array, base.pose_array + 1.0)  # the retry's plan
+    assert [(it.iteration, it.distance_gradient) for it in result.iterations] == \
+        [(1, "contact"), (2, "contact"), (3, "exact"), (4, "exact")] == seen
     assert result.message == ("converged here (with the exact distance gradient; the first attempt, with the "
                               "contact normal: check_failed: check_failed here)")
 
-    calls.clear()
     outcome.update(exact="relaxed")
-    result = solve(mesh.problem, mesh.points, opts)
+    result = run()
     assert [c[0] for c in calls] == ["contact", "exact"]
     assert not result.success and result.status == "check_failed" and result.time == 4.0
+    np.testing.assert_array_equal(result.pose_array, base.pose_array)  # the first attempt's plan
     assert result.message == "check_failed here; retried with the exact distance gradient: relaxed: relaxed here"
 
-    # A resumed solve resumes the retry from its own checkpoint, if there is one.
-    calls.clear()
-    (tmp_path / "run.exact.npz").write_bytes(b"")
-    solve(mesh.problem, mesh.points, opts, checkpoint=ckpt, resume=True)
-    assert calls == [("contact", 10.0, ckpt, True), ("exact", 8.0, tmp_path / "run.exact.npz", True)]
+    outcome.update(exact="time_limit")
+    result = run()
+    assert result.status == "time_limit" and not result.success
+    np.testing.assert_array_equal(result.pose_array, base.pose_array + 1.0)  # its last plan
+    assert result.message.startswith("time limit of 10 s reached in the retry with the exact distance gradient")
+    assert run(replace(opts, time_limit=None)) is not None and calls[1][1] is None
 
-    # No retry: a success, the time limit, no time left, a primitive environment, the
-    # option off, or the exact gradient already.
+    # Resumed: the retry from its own checkpoint (checked first: another solve's is refused
+    # before anything runs), and the first attempt from the start if it left none.
+    loaded = []
+    monkeypatch.setattr(stocs, "load_checkpoint", lambda path, digest: loaded.append(path))
+    retry_file.write_bytes(b"")
+    run(checkpoint=ckpt, resume=True)
+    assert loaded == [retry_file]
+    assert calls == [("contact", 10.0, ckpt, False), ("exact", 8.0, retry_file, True)]
+    (tmp_path / "run.npz").write_bytes(b"")
+    run(checkpoint=ckpt, resume=True)
+    assert calls == [("contact", 10.0, ckpt, True), ("exact", 8.0, retry_file, True)]
+
+    # No retry: a success, the time limit, the outer-iteration cap, no time left, a
+    # primitive environment, the option off, or the exact gradient already.
     for status, problem, options in [
         ("converged", mesh.problem, opts),
         ("time_limit", mesh.problem, opts),
+        ("iteration_limit", mesh.problem, opts),
         ("check_failed", mesh.problem, replace(opts, time_limit=2.0)),
         ("check_failed", load_builtin("box_push").problem, opts),
         ("check_failed", mesh.problem, replace(opts, exact_gradient_retry=False)),
     ]:
-        calls.clear()
         outcome.update(contact=status)
-        solve(problem, mesh.points, options)
+        run(options, problem)
         assert len(calls) == 1, (status, options)
-    calls.clear()
     outcome.update(exact="check_failed")
-    solve(mesh.problem, mesh.points, replace(opts, distance_gradient="exact"))
+    run(replace(opts, distance_gradient="exact"))
     assert [c[0] for c in calls] == ["exact"]

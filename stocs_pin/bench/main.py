@@ -287,12 +287,13 @@ def bench_main(argv=None) -> int:
         "Outer loops: " + "; ".join(
             ("the paper's Alg. 1 as published (`--paper-loop`: no support points, no hand-back on "
              "sinking, uniqueness also for deep points, a relaxed solve ends the loop, the cloud as "
-             "given)") if lp == "paper" else
+             "given, one attempt)") if lp == "paper" else
             ("stocs_pin's (support points for locally infeasible inner solves, hand-back to the "
              "oracle when a step sinks the cloud > 1 cm, points deeper than 1 mm added despite "
              "uniqueness, a relaxed solve stopped by the QP budget resumed, a relaxed plan that "
              "slid where it must not restarted once at the tighter relaxation, the mesh vertices "
-             "the object rests on at the start and goal added where the cloud misses them)") for lp in loops) + ".",
+             "the object rests on at the start and goal added where the cloud misses them, a solve on a "
+             "mesh that ends without a plan run again with the exact distance gradient)") for lp in loops) + ".",
         "",
     ]
     printed = []

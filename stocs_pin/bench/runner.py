@@ -49,7 +49,7 @@ log = logging.getLogger("stocs_pin.bench")
 LOOPS = ("stocs_pin", "paper")
 #: The StocsOptions overrides that make our loop the paper's Alg. 1.
 PAPER_LOOP = {"support_points": 0, "exchange_penetration": float("inf"), "deep_candidates": False,
-              "resume_relaxed": False, "tight_restart": False, "touch_points": False}
+              "resume_relaxed": False, "tight_restart": False, "touch_points": False, "exact_gradient_retry": False}
 CHANNEL_DIR = "channel"
 
 _TASKS: dict[str, PaperTask] = {}  # read by the worker processes (fork)

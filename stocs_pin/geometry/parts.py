@@ -354,7 +354,7 @@ class MeshPartition(SignedDistanceField):
 
     @property
     def smoothed_normals(self) -> bool:
-        return self.whole.smoothed_normals
+        return self.whole.smoothed_normals or any(part.smoothed_normals for part in self.parts)
 
     def hessian(self, points):
         return self.whole.hessian(points)
