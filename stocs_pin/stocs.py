@@ -548,19 +548,9 @@ def _retried(first: StocsResult, second: StocsResult, time_limit: float | None) 
                    time=first.time + second.time)
 
 
-def _solve_once(
-    problem: TrajectoryProblem,
-    cloud: np.ndarray,
-    options: StocsOptions | None = None,
-    *,
-    object_mesh=None,
-    environment_parts=(),
-    progress: Callable[[OuterIterationLog, int], None] | None = None,
-    checkpoint: str | os.PathLike | None = None,
-    resume: bool = False,
-) -> StocsResult:
-    """One run of the STOCS loop with ``options`` as they are (:func:`solve`)."""
-    opts = options or StocsOptions()
+def _solve_once(problem: TrajectoryProblem, cloud: np.ndarray, opts: StocsOptions, *, object_mesh,
+                environment_parts, progress, checkpoint, resume: bool) -> StocsResult:
+    """One run of the STOCS loop with ``opts`` as they are (:func:`solve`'s arguments)."""
     cloud = np.ascontiguousarray(cloud, dtype=np.float64)
     if cloud.ndim != 2 or cloud.shape[1] != 3 or len(cloud) == 0:
         raise ValueError(f"cloud must be a non-empty (n, 3) array, got shape {cloud.shape}")

@@ -228,6 +228,21 @@ def test_with_less_friction_the_ledge_push_slides_with_saturated_friction():
     assert phys.dissipation <= phys.tolerances.dissipation
 
 
+def _variant(load_tool, tmp_path, name, kind, seed=None):
+    """The ``kind`` variant of built-in task ``name`` (tools/task_variants.py), loaded."""
+    import tomllib
+
+    from stocs_pin.tasks import builtin_tasks, load_task
+
+    tool = load_tool("task_variants")
+    source = builtin_tasks()[name]
+    with open(source, "rb") as stream:
+        data = tool.VARIANTS[kind](tool._absolute_paths(tomllib.load(stream), source.parent))
+    path = tmp_path / f"{name}_{kind}.toml"
+    path.write_text(tool.to_toml(data))
+    return load_task(path, seed=seed)
+
+
 def test_on_a_coarse_grid_the_corner_push_loads_and_converges(load_tool, tmp_path):
     """box_corner with its environment baked onto an 8 mm grid (tools/task_variants.py,
     ``grid8``). The grid puts the cube's edge in the corner 1.3 mm (start) and 2.6 mm
@@ -235,17 +250,7 @@ def test_on_a_coarse_grid_the_corner_push_loads_and_converges(load_tool, tmp_pat
     that the loop stalled on a whole-cloud penetration of 2.5 mm that no point could
     mend. Whole-cloud penetration is now judged on exact distances where the grid says a
     point is inside (sdf.exact_deepest), in the reader, the loop and verify."""
-    import tomllib
-
-    from stocs_pin.tasks import builtin_tasks, load_task
-
-    tool = load_tool("task_variants")
-    source = builtin_tasks()["box_corner"]
-    with open(source, "rb") as stream:
-        data = tool.VARIANTS["grid8"](tool._absolute_paths(tomllib.load(stream), source.parent))
-    path = tmp_path / "box_corner_grid8.toml"
-    path.write_text(tool.to_toml(data))
-    task = load_task(path)
+    task = _variant(load_tool, tmp_path, "box_corner", "grid8")
     assert task.problem.environment.resolution == 0.008
     options = stocs_options_for(task)
     result = solve_task(task, options)
@@ -262,17 +267,7 @@ def test_on_a_scanned_table_the_retry_with_the_exact_gradient_pivots_the_box(loa
     lie 14 mrad, median, off it); the retry with ``distance_gradient="exact"``
     (``StocsOptions.exact_gradient_retry``) plans it, and the plan passes the check, the
     Coal mesh-level one included. Both attempts are in the result's log."""
-    import tomllib
-
-    from stocs_pin.tasks import builtin_tasks, load_task
-
-    tool = load_tool("task_variants")
-    source = builtin_tasks()["box_pivot"]
-    with open(source, "rb") as stream:
-        data = tool.VARIANTS["scan"](tool._absolute_paths(tomllib.load(stream), source.parent))
-    path = tmp_path / "box_pivot_scan.toml"
-    path.write_text(tool.to_toml(data))
-    task = load_task(path, seed=2)
+    task = _variant(load_tool, tmp_path, "box_pivot", "scan", seed=2)
     assert [p.kind for p in task.environment_parts] == ["mesh"]
     options = stocs_options_for(task)
     result = solve_task(task, options)
