@@ -61,7 +61,8 @@ def _solve(args) -> int:
     if args.max_outer is not None:
         overrides["max_outer_iterations"] = args.max_outer
     if args.distance_gradient is not None:
-        overrides["distance_gradient"] = args.distance_gradient
+        # A gradient chosen is the one used: no retry with the other.
+        overrides.update(distance_gradient=args.distance_gradient, exact_gradient_retry=False)
     options = stocs_options_for(task, OracleKind.parse(args.oracle), verbose=not args.quiet, **overrides)
     if not args.quiet:
         seed = f", seed {task.seed}" if task.seed is not None else ""
@@ -391,9 +392,9 @@ def build_parser() -> argparse.ArgumentParser:
     # (tests/test_cli_options.py checks that the parser accepts each).
     sol.add_argument("--distance-gradient", choices=("contact", "exact"), default=None,
                      help="linearise the contact distances on meshes with the smoothed contact "
-                          "normal (contact) or the distance's own gradient (exact); default: "
-                          "contact, and a solve on a mesh that ends without a plan runs again "
-                          "with exact (StocsOptions.exact_gradient_retry)")
+                          "normal (contact) or the distance's own gradient (exact), and only so; "
+                          "default: contact, and a solve on a mesh that ends without a plan runs "
+                          "again with exact (StocsOptions.exact_gradient_retry)")
     sol.add_argument("--seed", type=_nonnegative_int, default=None, metavar="N",
                      help="point-cloud sampling seed, replacing the task file's [object] seed "
                           "(mesh objects only; default: the file's, else 0)")

@@ -87,7 +87,8 @@ def test_time_limit_interrupts_the_inner_solve():
 
 
 def test_distance_gradient_reaches_the_solver_options(monkeypatch, capsys):
-    """``--distance-gradient`` offers the solver's choices and sets StocsOptions'."""
+    """``--distance-gradient`` offers the solver's choices and sets StocsOptions' (and then
+    no retry with the other)."""
     from stocs_pin import stocs
     from stocs_pin.mpcc import DISTANCE_GRADIENTS
 
@@ -97,13 +98,15 @@ def test_distance_gradient_reaches_the_solver_options(monkeypatch, capsys):
     seen = []
 
     def capture(task, options, **kwargs):
-        seen.append(options.distance_gradient)
+        seen.append((options.distance_gradient, options.exact_gradient_retry))
         return solve_task(task, options, **kwargs)
 
     monkeypatch.setattr(stocs, "solve_task", capture)
     assert main(["solve", "box_push", "-q", "--distance-gradient", "exact"]) == 0
+    assert main(["solve", "box_push", "-q", "--distance-gradient", "contact"]) == 0
     assert main(["solve", "box_push", "-q"]) == 0
-    assert seen == ["exact", "contact"]
+    # A gradient chosen is the one used; by default the contact normal, retried with exact.
+    assert seen == [("exact", False), ("contact", False), ("contact", True)]
 
 
 def test_max_outer_caps_the_outer_loop(capsys):
