@@ -334,7 +334,8 @@ def test_a_final_stage_converging_when_the_budget_ends_may_finish(monkeypatch):
     about the faces' normals; from the rounded frames' forces it crept at 0.8 per QP and
     did not converge in sqp.FACE_PASS_QPS). Without finishing, the loop goes on from the
     1e-4 relaxation (a relaxed solve stopped by the budget resumes) and ends relaxed in a
-    later outer iteration, which fails the true-contact check."""
+    later outer iteration, which fails the true-contact check (then the retry with the
+    exact distance gradient plans it, so it is turned off here)."""
     import stocs_pin.sqp as sqp
 
     task = load_builtin("box_ledge", seed=3)
@@ -346,7 +347,7 @@ def test_a_final_stage_converging_when_the_budget_ends_may_finish(monkeypatch):
     budget = options.inner_iterations
     assert budget < first.sqp_iterations <= budget + sqp.FINISH_EXTRA + sqp.FACE_PASS_QPS
     monkeypatch.setattr(sqp, "FINISH_EXTRA", 0)
-    cut = solve_task(task, options)
+    cut = solve_task(task, dataclasses.replace(options, exact_gradient_retry=False))
     assert not cut.success and cut.status == "check_failed" and cut.message.startswith("relaxed"), cut.message
 
 

@@ -389,7 +389,8 @@ def test_a_relaxed_solve_stopped_by_the_budget_resumes_at_its_relaxation(monkeyp
     assert second.index_points == first.index_points
     # [eps_start, eps reached] per inner solve: the second starts where the first ended.
     assert starts[0] is None and starts[2] == starts[1] < options.sqp.scholtes.eps_initial
-    stopped = solve_task(task, replace(options, resume_relaxed=False))
+    # One attempt: the retry with the exact distance gradient would run the loop again.
+    stopped = solve_task(task, replace(options, resume_relaxed=False, exact_gradient_retry=False))
     assert not stopped.success and len(stopped.iterations) == 1, stopped.message
 
 
